@@ -3,6 +3,8 @@
 #   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
 #   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb
 #   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --adaptive-rr
+import contextlib
+import ctypes
 import math
 import os
 import random
@@ -402,8 +404,9 @@ class Critic(nn.Module):
         features = self.trunk(h)
         n = self.num_critics if members is None else len(members)
         x = torch.cat([features, action], dim=-1).expand(n, -1, -1)  # same input for every head: a view
-        h1 = F.relu(self.fc1(x, members))
-        h2 = F.relu(self.fc2(h1, members))
+        # in place on the matmul output (its backward does not need it): one [N, B, H] buffer fewer
+        h1 = F.relu_(self.fc1(x, members))
+        h2 = F.relu_(self.fc2(h1, members))
         return [features, h1, h2]
 
     def forward(self, h, action, members=None) -> torch.Tensor:
@@ -1033,6 +1036,46 @@ def hyperparameter_table(values: dict) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
 
 
+def glibc():
+    """The C library when it is glibc (Linux), else None."""
+    try:
+        return ctypes.CDLL("libc.so.6")
+    except OSError:
+        return None
+
+
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -3, -4  # mallopt's parameter numbers in <malloc.h>
+GLIBC_DEFAULT_MMAP_MAX = 65536
+
+
+def keep_freed_cpu_memory() -> None:
+    """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
+    thresholds, so every update page-faults its activations in afresh (docs/benchmarks.md counts
+    the faults per update). Fixed thresholds keep freed blocks under 32 MB for reuse; bigger
+    ones are handled by `updates_on_the_heap`. Linux/glibc only."""
+    libc = glibc()
+    if libc is not None:
+        libc.mallopt(M_MMAP_THRESHOLD, 32 * 2**20)  # the largest value glibc accepts
+        libc.mallopt(M_TRIM_THRESHOLD, 2**30)
+
+
+@contextlib.contextmanager
+def updates_on_the_heap(device):
+    """CPU speed: the encoder's activations at batch 256 (40-65 MB) are above the largest mmap
+    threshold glibc takes, so they would still be mapped and faulted in afresh by every update.
+    While the updates run, mmap is off: they come from the heap and stay there for the next update.
+    Only then: replay storage and checkpoint copies stay mapped and go back to the OS when freed."""
+    libc = glibc() if device.type == "cpu" else None
+    if libc is None:
+        yield
+        return
+    libc.mallopt(M_MMAP_MAX, 0)
+    try:
+        yield
+    finally:
+        libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
+
+
 def seed_everything(seed: int, torch_deterministic: bool) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -1067,6 +1110,8 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
 
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if device.type == "cpu":
+        keep_freed_cpu_memory()
     env = make_env(args, args.seed)
     eval_env = make_env(args, args.seed + 10_000)
     act_dim = env.action_space.shape[0]
@@ -1161,12 +1206,13 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 if sps_origin is None:
                     sps_origin = (time.time(), global_step - 1)
                 n_updates = schedule.updates_this_step()
-                for n_rr in range(1, n_updates + 1):
-                    if n_rr % args.policy_update_interval == 0 or n_rr == n_updates:  # Line 14
-                        stats = critic_and_actor_step()
-                        run["actor_updates"] += 1
-                    else:
-                        stats = critic_step()
+                with updates_on_the_heap(device):
+                    for n_rr in range(1, n_updates + 1):
+                        if n_rr % args.policy_update_interval == 0 or n_rr == n_updates:  # Line 14
+                            stats = critic_and_actor_step()
+                            run["actor_updates"] += 1
+                        else:
+                            stats = critic_step()
                 run["num_updates"] += n_updates
                 agent.fau_count += n_updates if args.adaptive_rr else 0
                 schedule.record_initial_fau(agent)

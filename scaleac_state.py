@@ -4,6 +4,7 @@
 #   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --no-shrink-perturb --no-amplitude-scaling
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
+import ctypes
 import math
 import os
 import random
@@ -348,8 +349,9 @@ class EnsembleCritic(nn.Module):
         n = self.num_critics if members is None else len(members)
         x = torch.cat([obs, action], dim=-1)
         x = x.expand(n, *x.shape) if x.dim() == 2 else x  # same batch for every critic: a view, no copy
-        h1 = F.relu(self.fc1(x, members))
-        h2 = F.relu(self.fc2(h1, members))
+        # in place on the matmul output (its backward does not need it): one [N, B, H] buffer fewer
+        h1 = F.relu_(self.fc1(x, members))
+        h2 = F.relu_(self.fc2(h1, members))
         return [h1, h2]
 
     def forward(self, obs, action, members=None) -> torch.Tensor:
@@ -870,6 +872,20 @@ def hyperparameter_table(values: dict) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
 
 
+def keep_freed_cpu_memory() -> None:
+    """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
+    thresholds, so every update page-faults its activations in afresh (docs/benchmarks.md counts
+    the faults per update). Fixed thresholds keep freed blocks under 32 MB for reuse; bigger
+    ones (the replay storage) are still mapped and unmapped as before. Linux/glibc only."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3  # mallopt's parameter numbers in <malloc.h>
+    libc.mallopt(m_mmap_threshold, 32 * 2**20)  # the largest value glibc accepts
+    libc.mallopt(m_trim_threshold, 2**30)
+
+
 def seed_everything(seed: int, torch_deterministic: bool) -> None:
     random.seed(seed)
     np.random.seed(seed)
@@ -904,6 +920,8 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
 
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if device.type == "cpu":
+        keep_freed_cpu_memory()
     env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
     eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, os.path.join("videos", run_name),
                         args.max_episode_steps)

@@ -4,7 +4,10 @@
 
 Prints the operators by self CPU time for 40 critic updates of scaleac_state.py (Hopper sizes, N = 10,
 T_theta = 20), then for two updates of scaleac_pixel.py and of the plain DrQ-v2 reference of
-update_speed.py. Run by hand, like the other benchmarks.
+update_speed.py. All of it runs under the scripts' CPU allocator settings (keep_freed_cpu_memory and
+updates_on_the_heap, what their train() does on CPU), the plain reference too: the tables compare
+operators, not allocators.
+Run by hand, like the other benchmarks.
 """
 import os
 import sys
@@ -17,15 +20,18 @@ import update_speed  # noqa: E402
 
 
 def table(fn, n, rows=12):
-    fn(n)  # warm-up
-    with profile() as prof:
-        fn(n)
+    # both sides under the scripts' allocator settings (scaleac_pixel's loop runs its updates on the heap)
+    with update_speed.scaleac_pixel.updates_on_the_heap(torch.device("cpu")):
+        fn(n)  # warm-up
+        with profile() as prof:
+            fn(n)
     return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
 
 
 def main():
     torch.set_num_threads(2)
     torch.manual_seed(0)
+    update_speed.scaleac_state.keep_freed_cpu_memory()
     run, block = update_speed.make_scaleac(11, 3, 20)
     print(f"scaleac_state Hopper (11, 3), T_theta = 20: {2 * block} critic updates")
     print(table(run, 2 * block, rows=16))

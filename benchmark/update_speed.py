@@ -12,16 +12,24 @@ per-window ratios; a window slower than 1.5x its implementation's median counts 
 and is reported. FLOPs of one update are counted by torch's FlopCounterMode on the real code;
 the fp32 matmul rate of this machine is measured in the same run, and the table gives the share
 of that bound each update reaches.
+
+Each side runs in its own worker process (only one runs at a time), so that each has the
+process-wide settings its script would have: ours the scripts' `keep_freed_cpu_memory()` (what
+their `train()` does on CPU), the plain reference glibc's defaults. Two extra rows put both sides
+under the same setting, to show how much of the ratio is the code and how much the allocator.
 """
 
 import argparse
 import io
+import multiprocessing
 import os
 import platform
+import resource
 import statistics
 import tempfile
 import sys
 import time
+import traceback
 
 import numpy as np
 import torch
@@ -313,11 +321,15 @@ def make_pixel(act_dim=4, compile_flag=False):
     step = scaleac_pixel.make_update_step(agent, rb, args, with_actor=True)  # T_theta = 1
 
     def run(n_updates):
-        for _ in range(n_updates):
-            step()
+        with scaleac_pixel.updates_on_the_heap(DEVICE):  # as the script's loop runs them
+            for _ in range(n_updates):
+                step()
         return n_updates
 
-    return run, 1, rb, agent
+    def info():  # after some updates, so that the Adam moments exist
+        return {"bytes_per_slot": rb.bytes_per_slot(), "agent_bytes": serialized_bytes(agent.state_dict())}
+
+    return run, 1, info
 
 
 def make_plain_pixel(act_dim=4, size=2000):
@@ -398,30 +410,101 @@ def synchronize():
         torch.cuda.synchronize()
 
 
-def time_window(run, n_updates):
-    synchronize()
-    start = time.perf_counter()
-    done = run(n_updates)
-    synchronize()
-    return done / (time.perf_counter() - start)
+def minor_faults() -> int:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
-def bench(name, fast_run, fast_block, plain_run, windows, window_updates, bound_gflops, flop_updates):
-    window_updates = max(fast_block, window_updates // fast_block * fast_block)
-    fast_run(fast_block)  # warm-up (allocations, first-touch of Adam state)
-    plain_run(fast_block)
-    fast_rates, plain_rates = [], []
+BUILDERS = {"scaleac": make_scaleac, "sac": make_sac, "plain": make_plain, "pixel": make_pixel,
+            "plain_pixel": make_plain_pixel}
+
+
+def worker_main(conn, device: str, threads: int, keep_freed: bool) -> None:
+    """A worker process: builds update functions and times windows of them on request."""
+    global DEVICE
+    DEVICE = torch.device(device)
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    np.random.seed(0)
+    if keep_freed and DEVICE.type == "cpu":
+        scaleac_state.keep_freed_cpu_memory()  # as the scripts' train() does on CPU
+    runs, infos = {}, {}
+    while True:
+        command, key, *rest = conn.recv()
+        try:
+            if command == "build":  # -> updates per call
+                kind, kwargs = rest
+                built = BUILDERS[kind](**kwargs)
+                built = (built, 1, dict) if callable(built) else (*built, dict)[:3]
+                runs[key], infos[key] = built[0], built[2]
+                reply = built[1]
+            elif command == "info":  # -> what the builder reports besides timings
+                reply = infos[key]()
+            elif command == "window":  # -> (updates/s, page faults per update)
+                faults = minor_faults()
+                synchronize()
+                start = time.perf_counter()
+                done = runs[key](rest[0])
+                synchronize()
+                reply = (done / (time.perf_counter() - start), (minor_faults() - faults) / done)
+            elif command == "flops":
+                reply = count_flops(runs[key], rest[0])
+            elif command == "drop":
+                infos.pop(key, None)
+                reply = runs.pop(key, None) is not None
+            else:  # "exit"
+                conn.send(True)
+                return
+        except Exception:  # noqa: BLE001 -- sent back and raised in the parent
+            reply = ("error", traceback.format_exc())
+        conn.send(reply)
+
+
+class Worker:
+    """The parent's handle on one worker process."""
+
+    def __init__(self, threads: int, keep_freed: bool):
+        context = multiprocessing.get_context("spawn")  # a fresh interpreter: no state shared with the parent
+        self.conn, child = context.Pipe()
+        self.process = context.Process(target=worker_main, args=(child, str(DEVICE), threads, keep_freed), daemon=True)
+        self.process.start()
+
+    def __call__(self, *message):
+        self.conn.send(message)
+        reply = self.conn.recv()
+        if isinstance(reply, tuple) and reply[:1] == ("error",):
+            raise RuntimeError(f"benchmark worker failed on {message[:2]}:\n{reply[1]}")
+        return reply
+
+    def close(self):
+        self("exit", None)
+        self.process.join()
+
+
+def bench(name, ours, plain, windows, window_updates, bound_gflops):
+    """`ours` and `plain` are (worker, builder name, builder kwargs); returns one table row."""
+    (ours_worker, *ours_spec), (plain_worker, *plain_spec) = ours, plain
+    block = ours_worker("build", "ours", *ours_spec)
+    plain_worker("build", "plain", *plain_spec)
+    window_updates = max(block, window_updates // block * block)
+    ours_worker("window", "ours", block)  # warm-up (allocations, first-touch of Adam state)
+    plain_worker("window", "plain", block)
+    fast, slow = [], []
     for _ in range(windows):
-        fast_rates.append(time_window(fast_run, window_updates))
-        plain_rates.append(time_window(plain_run, window_updates))
+        fast.append(ours_worker("window", "ours", window_updates))
+        slow.append(plain_worker("window", "plain", window_updates))
+    fast_rates, plain_rates = [r for r, _ in fast], [r for r, _ in slow]
     ratios = [f / p for f, p in zip(fast_rates, plain_rates)]
-    flops = count_flops(fast_run, flop_updates)
+    flops = ours_worker("flops", "ours", block)
+    info = ours_worker("info", "ours")
+    ours_worker("drop", "ours")
+    plain_worker("drop", "plain")
     fast_med, plain_med = statistics.median(fast_rates), statistics.median(plain_rates)
     # a window slower than 1.5x its implementation's median was disturbed by other load
     disturbed = sum(r < fast_med / 1.5 for r in fast_rates) + sum(r < plain_med / 1.5 for r in plain_rates)
     return {"name": name, "fast": fast_med, "plain": plain_med, "ratio": statistics.median(ratios),
             "ratio_min": min(ratios), "ratio_max": max(ratios), "gflop": flops / 1e9,
-            "bound": flops * fast_med / (bound_gflops * 1e9), "disturbed": disturbed, "windows": windows}
+            "bound": flops * fast_med / (bound_gflops * 1e9), "disturbed": disturbed, "windows": windows,
+            "faults": (statistics.median(f for _, f in fast), statistics.median(f for _, f in slow)), "info": info}
 
 
 SIZES = {"Hopper": (11, 3), "Humanoid": (348, 17), "dog": (223, 38)}
@@ -455,55 +538,76 @@ def main():
         configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", *make_sac(obs_dim, act_dim),
                         make_plain(obs_dim, act_dim, 2, 1, min_policy=True)))
 
-    rows = []
-    start = time.time()
-    for name, fast_run, fast_block, plain_run in configs:
-        rows.append(bench(name, fast_run, fast_block, plain_run, windows, window_updates, bound, fast_block))
-        print(f"  done: {name} ({time.time() - start:.0f}s)", file=sys.stderr)
+    # ours runs as the scripts run it (their allocator setting), the plain reference with glibc's defaults
+    tuned, default = Worker(opts.threads, keep_freed=True), Worker(opts.threads, keep_freed=False)
+    configs = []
+    sizes = {"Hopper": SIZES["Hopper"]} if opts.quick else SIZES
+    for size_name, (obs_dim, act_dim) in sizes.items():
+        for t_theta in (20, 1):
+            configs.append((f"scaleac_state {size_name} ({obs_dim}, {act_dim}) T_theta={t_theta}",
+                            (tuned, "scaleac", dict(obs_dim=obs_dim, act_dim=act_dim, policy_update_interval=t_theta)),
+                            (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=10,
+                                                    policy_update_interval=t_theta))))
+    for size_name in (["Hopper"] if opts.quick else ["Hopper", "Humanoid"]):
+        obs_dim, act_dim = SIZES[size_name]
+        configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", (tuned, "sac", dict(obs_dim=obs_dim, act_dim=act_dim)),
+                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=2, policy_update_interval=1,
+                                                min_policy=True))))
+    hopper = dict(obs_dim=11, act_dim=3)
+    plain_hopper = dict(hopper, num_critics=10, policy_update_interval=20)
+    if DEVICE.type == "cpu":  # both sides under the same allocator setting: the code's share of the ratio
+        for worker, label in ((default, "glibc defaults"), (tuned, "keep_freed_cpu_memory")):
+            configs.append((f"scaleac_state Hopper T_theta=20, both sides with {label}",
+                            (worker, "scaleac", dict(hopper, policy_update_interval=20)), (worker, "plain", plain_hopper)))
     if not opts.no_compile:  # --compile: the same updates through torch.compile (compile time not timed)
-        obs_dim, act_dim = SIZES["Hopper"]
-        run, block = make_scaleac(obs_dim, act_dim, 20, {"compile": True})
-        rows.append(bench("scaleac_state Hopper (11, 3) T_theta=20, --compile", run, block,
-                          make_plain(obs_dim, act_dim, 10, 20), windows, window_updates, bound, block))
-        print(f"  done: compiled ({time.time() - start:.0f}s)", file=sys.stderr)
+        configs.append(("scaleac_state Hopper (11, 3) T_theta=20, --compile",
+                        (tuned, "scaleac", dict(hopper, policy_update_interval=20, extra={"compile": True})),
+                        (default, "plain", plain_hopper)))
     if DEVICE.type == "cuda":  # the GPU path: the whole update as one CUDA graph, with and without compile
         for flags in ({"cudagraphs": True}, {"cudagraphs": True, "compile": True}):
             label = ", ".join(f"--{k}" for k in flags)
             for size_name in ("Hopper", "Humanoid"):
-                obs_dim, act_dim = SIZES[size_name]
-                run, block = make_scaleac(obs_dim, act_dim, 20, flags)
-                rows.append(bench(f"scaleac_state {size_name} T_theta=20, {label}", run, block,
-                                  make_plain(obs_dim, act_dim, 10, 20), windows, window_updates, bound, block))
-            run, block = make_sac(*SIZES["Hopper"], flags)
-            rows.append(bench(f"sac_rr Hopper, {label}", run, block, make_plain(*SIZES["Hopper"], 2, 1, min_policy=True),
-                              windows, window_updates, bound, block))
-            print(f"  done: {label} ({time.time() - start:.0f}s)", file=sys.stderr)
-    pixel_run, _, pixel_rb, pixel_agent = make_pixel()
-    pixel_windows = 2 if opts.quick else 3
-    rows.append(bench("scaleac_pixel N=10 (batch 256, T_theta=1)", pixel_run, 1, make_plain_pixel(), pixel_windows,
-                      1 if opts.quick else 3, bound, 1))
+                size = dict(obs_dim=SIZES[size_name][0], act_dim=SIZES[size_name][1])
+                configs.append((f"scaleac_state {size_name} T_theta=20, {label}",
+                                (tuned, "scaleac", dict(size, policy_update_interval=20, extra=flags)),
+                                (default, "plain", dict(size, num_critics=10, policy_update_interval=20))))
+            configs.append((f"sac_rr Hopper, {label}", (tuned, "sac", dict(hopper, extra=flags)),
+                            (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1, min_policy=True))))
+
+    rows = []
+    start = time.time()
+    for name, ours, plain in configs:
+        rows.append(bench(name, ours, plain, windows, window_updates, bound))
+        print(f"  done: {name} ({time.time() - start:.0f}s)", file=sys.stderr)
+    pixel = bench("scaleac_pixel N=10 (batch 256, T_theta=1)", (tuned, "pixel", {}), (default, "plain_pixel", {}),
+                  2 if opts.quick else 3, 1 if opts.quick else 3, bound)
+    rows.append(pixel)
     print(f"  done: pixel ({time.time() - start:.0f}s)", file=sys.stderr)
+    tuned.close()
+    default.close()
     raw, loop, whole, learning = run_throughput(opts.threads)
     print(f"  done: run throughput ({time.time() - start:.0f}s)", file=sys.stderr)
 
     where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"{opts.threads} threads"
     print(f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; torch {torch.__version__}, "
           f"{where}; fp32 matmul bound {bound:.0f} GFLOP/s (best of six 0.5 s windows of a square matmul, in this run)\n")
-    print("| update (batch 256) | ours upd/s | plain upd/s | ratio (median, min-max) | GFLOP/update | share of bound | disturbed windows |")
-    print("|---|---|---|---|---|---|---|")
+    print("| update (batch 256) | ours upd/s | plain upd/s | ratio (median, min-max) | GFLOP/update | share of bound "
+          "| page faults/update (ours, plain) | disturbed windows |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         rate = (lambda x: f"{x:.2f}" if x < 10 else f"{x:.0f}")  # noqa: E731
         print(f"| {r['name']} | {rate(r['fast'])} | {rate(r['plain'])} | {r['ratio']:.2f}x ({r['ratio_min']:.2f}-{r['ratio_max']:.2f}) "
-              f"| {r['gflop']:.3f} | {100 * r['bound']:.0f}% | {r['disturbed']}/{2 * r['windows']} |")
+              f"| {r['gflop']:.3f} | {100 * r['bound']:.0f}% | {r['faults'][0]:.0f}, {r['faults'][1]:.0f} "
+              f"| {r['disturbed']}/{2 * r['windows']} |")
     print(f"\nsac_rr.py Hopper-v5, replay ratio 1 (env steps/s): raw env.step {raw:.0f}; the training loop with no "
           f"updates {loop:.0f} ({100 * loop / raw:.0f}% of raw); a whole run (1000 random + {learning} learning steps) {whole:.0f}")
     frame_bytes = 3 * 84 * 84
-    print(f"scaleac_pixel.py replay: {pixel_rb.bytes_per_slot()} bytes per stored transition (one 3x84x84 uint8 frame = "
+    print(f"scaleac_pixel.py replay: {pixel['info']['bytes_per_slot']} bytes per stored transition (one 3x84x84 uint8 frame = "
           f"{frame_bytes} bytes, + action, reward, flags; an episode of T steps takes T + 1 slots)")
     print("\n| checkpoint (default flags) | agent part (bytes) | replay buffer (bytes per transition) |\n|---|---|---|")
     for name, (fixed, per_transition) in checkpoint_fixed_bytes().items():
         print(f"| {name} | {fixed:,} | {per_transition} |")
-    print(f"| scaleac_pixel (4 action dims) | {serialized_bytes(pixel_agent.state_dict()):,} | {pixel_rb.bytes_per_slot()} |")
+    print(f"| scaleac_pixel (4 action dims) | {pixel['info']['agent_bytes']:,} | {pixel['info']['bytes_per_slot']} |")
     print(f"\n(total {time.time() - start:.0f}s)")
 
 

@@ -13,7 +13,7 @@ and is reported. FLOPs of one update are counted by torch's FlopCounterMode on t
 the fp32 matmul rate of this machine is measured in the same run, and the table gives the share
 of that bound each update reaches.
 
-Each side runs in its own worker process (only one runs at a time), so that each has the
+Each side runs in its own fresh worker process (only one runs at a time), so that each has the
 process-wide settings its script would have: ours the scripts' `keep_freed_cpu_memory()` (what
 their `train()` does on CPU), the plain reference glibc's defaults. Two extra rows put both sides
 under the same setting, to show how much of the ratio is the code and how much the allocator.
@@ -480,9 +480,22 @@ class Worker:
         self.process.join()
 
 
-def bench(name, ours, plain, windows, window_updates, bound_gflops):
-    """`ours` and `plain` are (worker, builder name, builder kwargs); returns one table row."""
-    (ours_worker, *ours_spec), (plain_worker, *plain_spec) = ours, plain
+def bench(name, ours, plain, windows, window_updates, bound_gflops, threads, same_process=False):
+    """`ours` and `plain` are (keep_freed, builder name, builder kwargs); each side gets a fresh
+    worker process (glibc's adaptive thresholds depend on a process's history), or both share one
+    with `same_process`. Returns one table row."""
+    (ours_keep, *ours_spec), (plain_keep, *plain_spec) = ours, plain
+    ours_worker = Worker(threads, ours_keep)
+    plain_worker = ours_worker if same_process else Worker(threads, plain_keep)
+    try:
+        return timed_row(name, ours_worker, ours_spec, plain_worker, plain_spec, windows, window_updates, bound_gflops)
+    finally:
+        ours_worker.close()
+        if not same_process:
+            plain_worker.close()
+
+
+def timed_row(name, ours_worker, ours_spec, plain_worker, plain_spec, windows, window_updates, bound_gflops):
     block = ours_worker("build", "ours", *ours_spec)
     plain_worker("build", "plain", *plain_spec)
     window_updates = max(block, window_updates // block * block)
@@ -539,7 +552,7 @@ def main():
                         make_plain(obs_dim, act_dim, 2, 1, min_policy=True)))
 
     # ours runs as the scripts run it (their allocator setting), the plain reference with glibc's defaults
-    tuned, default = Worker(opts.threads, keep_freed=True), Worker(opts.threads, keep_freed=False)
+    tuned, default = True, False  # keep_freed of a side's worker process
     configs = []
     sizes = {"Hopper": SIZES["Hopper"]} if opts.quick else SIZES
     for size_name, (obs_dim, act_dim) in sizes.items():
@@ -556,9 +569,10 @@ def main():
     hopper = dict(obs_dim=11, act_dim=3)
     plain_hopper = dict(hopper, num_critics=10, policy_update_interval=20)
     if DEVICE.type == "cpu":  # both sides under the same allocator setting: the code's share of the ratio
-        for worker, label in ((default, "glibc defaults"), (tuned, "keep_freed_cpu_memory")):
-            configs.append((f"scaleac_state Hopper T_theta=20, both sides with {label}",
-                            (worker, "scaleac", dict(hopper, policy_update_interval=20)), (worker, "plain", plain_hopper)))
+        for keep, label in ((default, "glibc defaults"), (tuned, "keep_freed_cpu_memory")):
+            configs.append((f"scaleac_state Hopper T_theta=20, both sides with {label} (one process)",
+                            (keep, "scaleac", dict(hopper, policy_update_interval=20)), (keep, "plain", plain_hopper),
+                            True))
     if not opts.no_compile:  # --compile: the same updates through torch.compile (compile time not timed)
         configs.append(("scaleac_state Hopper (11, 3) T_theta=20, --compile",
                         (tuned, "scaleac", dict(hopper, policy_update_interval=20, extra={"compile": True})),
@@ -576,15 +590,13 @@ def main():
 
     rows = []
     start = time.time()
-    for name, ours, plain in configs:
-        rows.append(bench(name, ours, plain, windows, window_updates, bound))
+    for name, ours, plain, *same_process in configs:
+        rows.append(bench(name, ours, plain, windows, window_updates, bound, opts.threads, *same_process))
         print(f"  done: {name} ({time.time() - start:.0f}s)", file=sys.stderr)
     pixel = bench("scaleac_pixel N=10 (batch 256, T_theta=1)", (tuned, "pixel", {}), (default, "plain_pixel", {}),
-                  2 if opts.quick else 3, 1 if opts.quick else 3, bound)
+                  2 if opts.quick else 3, 1 if opts.quick else 3, bound, opts.threads)
     rows.append(pixel)
     print(f"  done: pixel ({time.time() - start:.0f}s)", file=sys.stderr)
-    tuned.close()
-    default.close()
     raw, loop, whole, learning = run_throughput(opts.threads)
     print(f"  done: run throughput ({time.time() - start:.0f}s)", file=sys.stderr)
 

@@ -20,6 +20,7 @@ under the same setting, to show how much of the ratio is the code and how much t
 """
 
 import argparse
+import contextlib
 import io
 import multiprocessing
 import os
@@ -332,7 +333,7 @@ def make_pixel(act_dim=4, compile_flag=False):
     return run, 1, info
 
 
-def make_plain_pixel(act_dim=4, size=2000):
+def make_plain_pixel(act_dim=4, size=2000, on_heap=False):
     plain = PlainDrQ(act_dim)
     rng = np.random.default_rng(0)
     data = {"obs": rng.integers(0, 256, (size, 9, 84, 84), dtype=np.uint8),
@@ -342,9 +343,11 @@ def make_plain_pixel(act_dim=4, size=2000):
             "discounts": np.full(size, 0.99**3, np.float32)}
 
     def run(n_updates):
-        for _ in range(n_updates):
-            idx = np.random.randint(0, size, 256)
-            plain.update({k: v[idx] for k, v in data.items()})
+        # on_heap: under the script's setting for its updates, to compare code with code
+        with scaleac_pixel.updates_on_the_heap(DEVICE) if on_heap else contextlib.nullcontext():
+            for _ in range(n_updates):
+                idx = np.random.randint(0, size, 256)
+                plain.update({k: v[idx] for k, v in data.items()})
         return n_updates
 
     return run
@@ -596,6 +599,10 @@ def main():
     pixel = bench("scaleac_pixel N=10 (batch 256, T_theta=1)", (tuned, "pixel", {}), (default, "plain_pixel", {}),
                   2 if opts.quick else 3, 1 if opts.quick else 3, bound, opts.threads)
     rows.append(pixel)
+    if DEVICE.type == "cpu":  # the code's share of the pixel ratio: both sides under the scripts' settings
+        rows.append(bench("scaleac_pixel N=10, both sides with keep_freed_cpu_memory and updates_on_the_heap (one process)",
+                          (tuned, "pixel", {}), (tuned, "plain_pixel", {"on_heap": True}), 2 if opts.quick else 3,
+                          1 if opts.quick else 3, bound, opts.threads, same_process=True))
     print(f"  done: pixel ({time.time() - start:.0f}s)", file=sys.stderr)
     raw, loop, whole, learning = run_throughput(opts.threads)
     print(f"  done: run throughput ({time.time() - start:.0f}s)", file=sys.stderr)

@@ -523,6 +523,12 @@ def timed_row(name, ours_worker, ours_spec, plain_worker, plain_spec, windows, w
             "faults": (statistics.median(f for _, f in fast), statistics.median(f for _, f in slow)), "info": info}
 
 
+def progress(row, start):
+    """A row's numbers as soon as it is measured (stderr), so that a run stopped early still reports."""
+    print(f"  done ({time.time() - start:.0f}s): {row['name']}: ours {row['fast']:.3g} upd/s, plain {row['plain']:.3g}, "
+          f"ratio {row['ratio']:.2f}x, {100 * row['bound']:.0f}% of bound", file=sys.stderr)
+
+
 SIZES = {"Hopper": (11, 3), "Humanoid": (348, 17), "dog": (223, 38)}
 
 
@@ -532,8 +538,8 @@ def main():
     parser.add_argument("--windows", type=int, default=5, help="alternating timing windows per configuration")
     parser.add_argument("--window-updates", type=int, default=60, help="critic updates per window")
     parser.add_argument("--quick", action="store_true", help="2 windows of 20 updates, Hopper sizes only")
-    parser.add_argument("--no-compile", action="store_true", help="skip the --compile row (its compile takes ~1 min)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda; on cuda, --cudagraphs rows are added")
+    parser.add_argument("--no-compile", action="store_true", help="skip the rows with --compile (each compile takes ~1 min)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda; on cuda, --cudagraphs rows come first")
     opts = parser.parse_args()
     global DEVICE
     DEVICE = torch.device(opts.device)
@@ -580,30 +586,37 @@ def main():
         configs.append(("scaleac_state Hopper (11, 3) T_theta=20, --compile",
                         (tuned, "scaleac", dict(hopper, policy_update_interval=20, extra={"compile": True})),
                         (default, "plain", plain_hopper)))
-    if DEVICE.type == "cuda":  # the GPU path: the whole update as one CUDA graph, with and without compile
-        for flags in ({"cudagraphs": True}, {"cudagraphs": True, "compile": True}):
-            label = ", ".join(f"--{k}" for k in flags)
-            for size_name in ("Hopper", "Humanoid"):
-                size = dict(obs_dim=SIZES[size_name][0], act_dim=SIZES[size_name][1])
-                configs.append((f"scaleac_state {size_name} T_theta=20, {label}",
-                                (tuned, "scaleac", dict(size, policy_update_interval=20, extra=flags)),
-                                (default, "plain", dict(size, num_critics=10, policy_update_interval=20))))
-            configs.append((f"sac_rr Hopper, {label}", (tuned, "sac", dict(hopper, extra=flags)),
-                            (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1, min_policy=True))))
+    if DEVICE.type == "cuda":  # the GPU path first: the whole update as one CUDA graph
+        graphed = []
+        for size_name in ("Hopper", "Humanoid"):
+            size = dict(obs_dim=SIZES[size_name][0], act_dim=SIZES[size_name][1])
+            graphed.append((f"scaleac_state {size_name} T_theta=20, --cudagraphs",
+                            (tuned, "scaleac", dict(size, policy_update_interval=20, extra={"cudagraphs": True})),
+                            (default, "plain", dict(size, num_critics=10, policy_update_interval=20))))
+        graphed.append(("sac_rr Hopper, --cudagraphs", (tuned, "sac", dict(hopper, extra={"cudagraphs": True})),
+                        (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1, min_policy=True))))
+        configs = graphed + configs
+        if not opts.no_compile:  # with compile too, last: Hopper only, each compile of the two update steps takes a while
+            configs.append(("scaleac_state Hopper T_theta=20, --cudagraphs --compile",
+                            (tuned, "scaleac", dict(hopper, policy_update_interval=20,
+                                                    extra={"cudagraphs": True, "compile": True})),
+                            (default, "plain", plain_hopper)))
 
     rows = []
     start = time.time()
     for name, ours, plain, *same_process in configs:
         rows.append(bench(name, ours, plain, windows, window_updates, bound, opts.threads, *same_process))
-        print(f"  done: {name} ({time.time() - start:.0f}s)", file=sys.stderr)
+        progress(rows[-1], start)
+    pixel_updates = 1 if opts.quick else (3 if DEVICE.type == "cpu" else 30)  # ~1 s a pixel update on 2 CPU cores
     pixel = bench("scaleac_pixel N=10 (batch 256, T_theta=1)", (tuned, "pixel", {}), (default, "plain_pixel", {}),
-                  2 if opts.quick else 3, 1 if opts.quick else 3, bound, opts.threads)
+                  2 if opts.quick else 3, pixel_updates, bound, opts.threads)
     rows.append(pixel)
+    progress(pixel, start)
     if DEVICE.type == "cpu":  # the code's share of the pixel ratio: both sides under the scripts' settings
         rows.append(bench("scaleac_pixel N=10, both sides with keep_freed_cpu_memory and updates_on_the_heap (one process)",
                           (tuned, "pixel", {}), (tuned, "plain_pixel", {"on_heap": True}), 2 if opts.quick else 3,
-                          1 if opts.quick else 3, bound, opts.threads, same_process=True))
-    print(f"  done: pixel ({time.time() - start:.0f}s)", file=sys.stderr)
+                          pixel_updates, bound, opts.threads, same_process=True))
+        progress(rows[-1], start)
     raw, loop, whole, learning = run_throughput(opts.threads)
     print(f"  done: run throughput ({time.time() - start:.0f}s)", file=sys.stderr)
 

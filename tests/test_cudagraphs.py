@@ -1,0 +1,124 @@
+"""--cudagraphs (CUDA only; skipped without a GPU, so never in CI): every replay of a captured
+update is a real update and computes what the eager update computes from the same state and
+random-number state; an update makes no host synchronisation; a short training run works.
+`benchmark/gpu_check.sh` runs this file on a GPU machine."""
+
+import numpy as np
+import pytest
+import torch
+
+import sac_rr
+import scaleac_pixel as px
+import scaleac_state as sa
+
+pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
+CUDA = torch.device("cuda")
+
+
+def state_tensors(agent) -> list:
+    """Everything an update writes: parameters, buffers, optimizer state, loose tensors (log alpha,
+    non-finite flags, the exploration std)."""
+    tensors = []
+    for value in vars(agent).values():
+        if isinstance(value, torch.nn.Module):
+            tensors += list(value.parameters()) + list(value.buffers())
+        elif isinstance(value, torch.optim.Optimizer):
+            tensors += [v for state in value.state.values() for v in state.values() if torch.is_tensor(v)]
+        elif torch.is_tensor(value):
+            tensors.append(value)
+    return tensors
+
+
+def check_replays_match_eager(agent, step, replays=3):
+    for _ in range(5):  # 3 eager warm-ups, the capture with its replay, one more replay
+        step()
+    assert step.graph is not None
+    tensors = state_tensors(agent)
+    for _ in range(replays):
+        before = [t.detach().clone() for t in tensors]
+        rng = torch.cuda.get_rng_state()
+        graph_stats = {k: v.detach().clone() for k, v in step().items()}
+        after_graph = [t.detach().clone() for t in tensors]
+        assert any(not torch.equal(a, b) for a, b in zip(before, after_graph)), "a replay changed nothing"
+        with torch.no_grad():  # the same update, eagerly, from the same state and random numbers
+            for t, saved in zip(tensors, before):
+                t.copy_(saved)
+        torch.cuda.set_rng_state(rng)
+        eager_stats = step.fn()
+        for key, value in graph_stats.items():
+            torch.testing.assert_close(eager_stats[key], value, rtol=1e-4, atol=1e-5, msg=key)
+        for t, graphed in zip(tensors, after_graph):
+            torch.testing.assert_close(t, graphed, rtol=1e-4, atol=1e-4)
+
+
+def check_no_host_sync(step):
+    step.fn()  # lazy state (Adam moments) first
+    torch.cuda.synchronize()
+    torch.cuda.set_sync_debug_mode("error")  # any .item(), nonzero, host copy ... raises
+    try:
+        step.fn()
+    finally:
+        torch.cuda.set_sync_debug_mode("default")
+
+
+def fill_state_buffer(rb, n, obs_dim, act_dim):
+    rng = np.random.default_rng(0)
+    for _ in range(n):
+        rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
+               rng.standard_normal(obs_dim), rng.random() < 0.1)
+
+
+def scaleac_step(with_actor):
+    torch.manual_seed(0)
+    args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, cudagraphs=True)
+    agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, CUDA, -2.0)
+    rb = sa.ReplayBuffer(300, 5, 2, CUDA)
+    fill_state_buffer(rb, 300, 5, 2)
+    return agent, sa.make_update_step(agent, rb, args, with_actor=with_actor)
+
+
+def sac_step():
+    torch.manual_seed(0)
+    args = sac_rr.Args(hidden_dim=32, batch_size=32, cudagraphs=True)
+    agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, CUDA)
+    rb = sac_rr.ReplayBuffer(300, 5, 2, CUDA)
+    fill_state_buffer(rb, 300, 5, 2)
+    return agent, sac_rr.make_update_step(agent, rb, args)
+
+
+def pixel_step():
+    torch.manual_seed(0)
+    args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True)
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA, px.task_defaults(args))
+    rb = px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, CUDA)
+    rng = np.random.default_rng(0)
+    rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
+    for t in range(60):
+        rb.add(rng.uniform(-1, 1, 2), rng.standard_normal(), False, t % 20 == 19,
+               rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
+        if t % 20 == 19:
+            rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
+    return agent, px.make_update_step(agent, rb, args, with_actor=True)
+
+
+BUILDS = {"scaleac_state critic": lambda: scaleac_step(False), "scaleac_state critic+actor": lambda: scaleac_step(True),
+          "sac_rr": sac_step, "scaleac_pixel": pixel_step}
+
+
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_graph_replays_match_eager_updates(name):
+    check_replays_match_eager(*BUILDS[name]())
+
+
+@pytest.mark.parametrize("name", list(BUILDS))
+def test_an_update_makes_no_host_synchronisation(name):
+    check_no_host_sync(BUILDS[name]()[1])
+
+
+def test_short_cudagraphs_runs(tmp_path):
+    common = dict(env_id="InvertedPendulum-v5", total_timesteps=600, learning_starts=300, batch_size=64,
+                  eval_interval=300, dormant_interval=300, progress_bar=False, log_interval=100, cudagraphs=True)
+    out = sac_rr.train(sac_rr.Args(replay_ratio=2, **common), run_dir=str(tmp_path / "sac"))
+    assert out["num_updates"] == 2 * 300
+    out = sa.train(sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
+    assert out["critic_updates"] == 4 * 300

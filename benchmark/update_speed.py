@@ -14,9 +14,14 @@ the fp32 matmul rate of this machine is measured in the same run, and the table 
 of that bound each update reaches.
 
 Each side runs in its own fresh worker process (only one runs at a time), so that each has the
-process-wide settings its script would have: ours the scripts' `keep_freed_cpu_memory()` (what
-their `train()` does on CPU), the plain reference glibc's defaults. Two extra rows put both sides
-under the same setting, to show how much of the ratio is the code and how much the allocator.
+process-wide settings its script would have: ours the scripts' CPU allocator settings
+(`keep_freed_cpu_memory()`, and `updates_on_the_heap()` for pixels: what their `train()` does on
+CPU), the plain reference glibc's defaults. The rows marked "(one process)" put both sides under
+the same settings, to show how much of a ratio is the code and how much the allocator.
+
+On CUDA (`--device cuda`) the `--cudagraphs` rows come first and every row is also printed to
+stderr as soon as it is measured. FLOPs of a `--compile` or `--cudagraphs` row are counted on the
+same update run eagerly (the counter does not see compiled kernels or graph replays).
 """
 
 import argparse
@@ -430,7 +435,7 @@ def worker_main(conn, device: str, threads: int, keep_freed: bool) -> None:
     np.random.seed(0)
     if keep_freed and DEVICE.type == "cpu":
         scaleac_state.keep_freed_cpu_memory()  # as the scripts' train() does on CPU
-    runs, infos = {}, {}
+    runs, infos, specs = {}, {}, {}
     while True:
         command, key, *rest = conn.recv()
         try:
@@ -438,7 +443,7 @@ def worker_main(conn, device: str, threads: int, keep_freed: bool) -> None:
                 kind, kwargs = rest
                 built = BUILDERS[kind](**kwargs)
                 built = (built, 1, dict) if callable(built) else (*built, dict)[:3]
-                runs[key], infos[key] = built[0], built[2]
+                runs[key], infos[key], specs[key] = built[0], built[2], (kind, kwargs)
                 reply = built[1]
             elif command == "info":  # -> what the builder reports besides timings
                 reply = infos[key]()
@@ -450,9 +455,16 @@ def worker_main(conn, device: str, threads: int, keep_freed: bool) -> None:
                 synchronize()
                 reply = (done / (time.perf_counter() - start), (minor_faults() - faults) / done)
             elif command == "flops":
-                reply = count_flops(runs[key], rest[0])
+                run, (kind, kwargs) = runs[key], specs[key]
+                extra = kwargs.get("extra") or {}
+                if extra.get("cudagraphs") or extra.get("compile"):
+                    # graph replays and compiled kernels are invisible to the counter: count the same update eagerly
+                    eager = {k: v for k, v in extra.items() if k not in ("cudagraphs", "compile")}
+                    run = BUILDERS[kind](**{**kwargs, "extra": eager})[0]
+                reply = count_flops(run, rest[0])
             elif command == "drop":
                 infos.pop(key, None)
+                specs.pop(key, None)
                 reply = runs.pop(key, None) is not None
             else:  # "exit"
                 conn.send(True)

@@ -5,6 +5,7 @@
 #   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --adaptive-rr
 import contextlib
 import ctypes
+import functools
 import math
 import os
 import random
@@ -1036,6 +1037,7 @@ def hyperparameter_table(values: dict) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
 
 
+@functools.lru_cache(maxsize=None)  # loaded once: updates_on_the_heap runs every env step
 def glibc():
     """The C library when it is glibc (Linux), else None."""
     try:

@@ -313,8 +313,8 @@ def make_plain(obs_dim, act_dim, num_critics, policy_update_interval, min_policy
     return run
 
 
-def make_pixel(act_dim=4, compile_flag=False):
-    args = scaleac_pixel.Args(batch_size=256, compile=compile_flag)
+def make_pixel(act_dim=4):
+    args = scaleac_pixel.Args(batch_size=256)
     resolved = scaleac_pixel.task_defaults(args)
     agent = scaleac_pixel.VisualScaleAC((9, 84, 84), act_dim, args, DEVICE, resolved)
     rb = scaleac_pixel.FrameReplayBuffer(5000, (3, 84, 84), act_dim, 3, 3, 0.99, DEVICE)

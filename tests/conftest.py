@@ -5,6 +5,7 @@ import sys
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
@@ -30,6 +31,31 @@ def read_scalars(run_dir):
     accumulator = EventAccumulator(run_dir, size_guidance={"scalars": 0})
     accumulator.Reload()
     return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
+
+
+def fill_state_buffer(rb, n, obs_dim, act_dim, seed=0):
+    """n random transitions (none terminal) into a state replay buffer of any of the scripts."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
+               rng.standard_normal(obs_dim), False)
+    return rb
+
+
+def fill_pixel_buffer(rb, act_dim, frame_size=32, steps=60, episode_length=20, seed=0):
+    """Random frames into scaleac_pixel's FrameReplayBuffer, in episodes of `episode_length` steps."""
+    rng = np.random.default_rng(seed)
+
+    def frame():
+        return rng.integers(0, 256, (3, frame_size, frame_size), dtype=np.uint8)
+
+    rb.add_first(frame())
+    for t in range(steps):
+        episode_end = t % episode_length == episode_length - 1
+        rb.add(rng.uniform(-1, 1, act_dim), rng.standard_normal(), False, episode_end, frame())
+        if episode_end:
+            rb.add_first(frame())
+    return rb
 
 
 @pytest.fixture(autouse=True)

@@ -5,6 +5,7 @@ import torch
 
 import sac_rr
 import scaleac_state as sa
+from conftest import fill_pixel_buffer, fill_state_buffer
 
 
 @pytest.fixture
@@ -19,10 +20,7 @@ def build_scaleac(compile_flag):
     args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3, policy_update_interval=2,
                    compile=compile_flag)
     agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"), -2.0)
-    rb = sa.ReplayBuffer(200, 5, 2, "cpu")
-    rng = np.random.default_rng(0)
-    for _ in range(200):
-        rb.add(rng.standard_normal(5), rng.uniform(-1, 1, 2), rng.standard_normal(), rng.standard_normal(5), False)
+    rb = fill_state_buffer(sa.ReplayBuffer(200, 5, 2, "cpu"), 200, 5, 2)
     return agent, rb, args
 
 
@@ -53,10 +51,7 @@ def test_compiled_sac_update_matches_eager(inductor_uses_torch_random):
         torch.manual_seed(0)
         args = sac_rr.Args(hidden_dim=32, batch_size=32, compile=compile_flag)
         agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
-        rb = sac_rr.ReplayBuffer(200, 5, 2, "cpu")
-        rng = np.random.default_rng(0)
-        for _ in range(200):
-            rb.add(rng.standard_normal(5), rng.uniform(-1, 1, 2), rng.standard_normal(), rng.standard_normal(5), False)
+        rb = fill_state_buffer(sac_rr.ReplayBuffer(200, 5, 2, "cpu"), 200, 5, 2)
         torch.manual_seed(1)
         step = sac_rr.make_update_step(agent, rb, args)
         for _ in range(6):
@@ -78,14 +73,7 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
         args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, compile=compile_flag)
         resolved = px.task_defaults(args)
         agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), resolved)  # small frames: a quick compile
-        rb = px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu")
-        rng = np.random.default_rng(0)
-        rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
-        for t in range(60):
-            rb.add(rng.uniform(-1, 1, 2), rng.standard_normal(), False, t % 20 == 19,
-                   rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
-            if t % 20 == 19:
-                rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
+        rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
         torch.manual_seed(1)
         step = px.make_update_step(agent, rb, args, with_actor=True)
         for _ in range(3):

@@ -10,6 +10,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
+from conftest import fill_pixel_buffer, fill_state_buffer
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 CUDA = torch.device("cuda")
@@ -61,13 +62,6 @@ def check_no_host_sync(step):
         torch.cuda.set_sync_debug_mode("default")
 
 
-def fill_state_buffer(rb, n, obs_dim, act_dim):
-    rng = np.random.default_rng(0)
-    for _ in range(n):
-        rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
-               rng.standard_normal(obs_dim), rng.random() < 0.1)
-
-
 def scaleac_step(with_actor):
     torch.manual_seed(0)
     args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, cudagraphs=True)
@@ -90,14 +84,7 @@ def pixel_step():
     torch.manual_seed(0)
     args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True)
     agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA, px.task_defaults(args))
-    rb = px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, CUDA)
-    rng = np.random.default_rng(0)
-    rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
-    for t in range(60):
-        rb.add(rng.uniform(-1, 1, 2), rng.standard_normal(), False, t % 20 == 19,
-               rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
-        if t % 20 == 19:
-            rb.add_first(rng.integers(0, 256, (3, 32, 32), dtype=np.uint8))
+    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, CUDA), act_dim=2)
     return agent, px.make_update_step(agent, rb, args, with_actor=True)
 
 

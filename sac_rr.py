@@ -3,6 +3,7 @@
 #   SAC:    python sac_rr.py --env-id Hopper-v5
 #   SAC RR: python sac_rr.py --env-id Hopper-v5 --replay-ratio 32
 #   SR-SAC: python sac_rr.py --env-id humanoid-run --replay-ratio 128 --reset-interval 2560000
+#   Figure 1 (critic replay ratio raised as Chen et al.): python sac_rr.py --env-id Hopper-v5 --replay-ratio 32 --policy-update-interval 20
 import ctypes
 import math
 import os
@@ -29,6 +30,8 @@ TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
 class Args:
     exp_name: str = "sac_rr"
     """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
@@ -77,8 +80,8 @@ class Args:
     """Polyak factor of the target critics: target <- rho * target + (1 - rho) * online"""
     batch_size: int = 256
     """minibatch size of each gradient update"""
-    learning_starts: int = 5000
-    """the first `learning_starts` env steps take uniform random actions and make no update"""
+    learning_starts: Optional[int] = None
+    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the actor"""
     q_lr: float = 3e-4
@@ -92,13 +95,17 @@ class Args:
     init_temperature: float = 1.0
     """initial temperature beta (kept fixed with --no-autotune)"""
     target_entropy: Optional[float] = None
-    """entropy target of the temperature loss (None = -|A|)"""
+    """entropy target of the temperature loss (None = suite default: REDQ's MBPO values on MuJoCo, -|A| where it has none; SR-SAC's -|A|/2 on DMC)"""
 
     # Replay ratio and SR-SAC
     replay_ratio: int = 1
-    """gradient updates of critics and actor per environment step, once learning has started"""
+    """critic updates per environment step, once learning has started"""
+    policy_update_interval: int = 1
+    """actor and temperature update on every this-many-th critic update and on the last of each env step (REDQ's policy_update_delay: 1 = SAC and SR-SAC, 20 = Figure 1 as Chen et al.)"""
     reset_interval: int = 0
-    """SR-SAC: full reset of all networks, temperature and optimizers every this many gradient updates (0 = off; SR-SAC uses 2560000)"""
+    """SR-SAC: full reset of all networks, temperature and optimizers once this many gradient updates have passed since the last one (0 = off; SR-SAC uses 2560000)"""
+    reset_check_interval: int = 5000
+    """env steps between the points at which a due reset happens (SR-SAC's code: its evaluation interval, 5000); 0 = at the end of each env step in which the update count crossed a multiple of --reset-interval"""
 
     # Evaluation and diagnostics
     eval_interval: int = 5000
@@ -147,13 +154,17 @@ def validate_args(args: Args) -> None:
 
     require(args.replay_ratio >= 1, "--replay-ratio", "an integer >= 1", args.replay_ratio)
     require(args.reset_interval >= 0, "--reset-interval", "an integer >= 0 (0 = off)", args.reset_interval)
+    require(args.reset_check_interval >= 0, "--reset-check-interval", "an integer >= 0 (0 = exact multiples of --reset-interval)",
+            args.reset_check_interval)
+    require(args.policy_update_interval >= 1, "--policy-update-interval", "an integer >= 1", args.policy_update_interval)
     require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
     require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
     require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
     require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
     require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
     require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
-    require(args.learning_starts >= 0, "--learning-starts", "an integer >= 0", args.learning_starts)
+    require(args.learning_starts is None or args.learning_starts >= 0, "--learning-starts",
+            "an integer >= 0 or None (suite default)", args.learning_starts)
     require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
     require(args.buffer_size >= 1, "--buffer-size", "an integer >= 1", args.buffer_size)
     require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
@@ -164,9 +175,30 @@ def validate_args(args: Args) -> None:
             "an integer >= 1 or None", args.max_episode_steps)
     require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
     require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
+    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
+                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
+            args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
     check_env_id(args.env_id)
+
+
+# REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
+MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
+
+
+def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
+    """The settings of the codebase the paper ran each suite on, resolved from the env id (explicit
+    flags win): MuJoCo on REDQ's code, DMC on SR-SAC's (Appendix B)."""
+    is_dmc = dmc_task(args.env_id) is not None
+    learning_starts = args.learning_starts if args.learning_starts is not None else (10_000 if is_dmc else 5000)
+    target_entropy = args.target_entropy
+    if target_entropy is None and act_dim is not None:
+        if is_dmc:
+            target_entropy = -act_dim / 2.0  # SR-SAC's DMC setting
+        else:
+            target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
+    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "target_entropy": target_entropy}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -354,6 +386,17 @@ class Actor(nn.Module):
 # ---------------------------------------------------------------------------------------------
 # Replay buffer: preallocated tensors on the training device, so sampling is one gather per field
 # ---------------------------------------------------------------------------------------------
+RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
+
+
+def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """Uniform integers in [0, size), `size` a device tensor: no host sync, so it runs inside a CUDA
+    graph while the buffer grows. 62 random bits modulo size favour no index by more than
+    size / 2^62 (2e-12 at 10^7 transitions); float32 `rand() * size` favours some by ~6% at 10^6."""
+    bits = torch.randint(0, 2**RANDOM_BITS, (batch_size,), device=size.device, generator=generator)
+    return bits % size
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.capacity, self.device = capacity, device
@@ -365,7 +408,7 @@ class ReplayBuffer:
         self.terminations = torch.empty((capacity,), dtype=torch.float32, device=device)
         self.ptr, self.size = 0, 0
         # the fill level as a device tensor, so that sampling inside a CUDA graph sees it grow
-        self.size_tensor = torch.zeros((), dtype=torch.float32, device=device)
+        self.size_tensor = torch.zeros((), dtype=torch.int64, device=device)
 
     def add(self, obs, action, reward: float, next_obs, terminated: bool) -> None:
         """Store (s, a, r, s', terminated). Actions are stored in [-1, 1]. A truncation is stored
@@ -402,10 +445,9 @@ class ReplayBuffer:
         self.ptr, self.size = ptr, size
         self.size_tensor.fill_(self.size)
 
-    def sample(self, batch_size: int) -> dict:
-        """Uniform indices in [0, size), drawn on the device from the device-side size (graph safe)."""
-        idx = (torch.rand(batch_size, device=self.device) * self.size_tensor).long()
-        return self.gather(idx.clamp_(max=self.size_tensor.long() - 1))
+    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None) -> dict:
+        """A minibatch of transitions drawn uniformly (with replacement) from the filled part."""
+        return self.gather(uniform_indices(batch_size, self.size_tensor, generator))
 
     def gather(self, idx: torch.Tensor) -> dict:
         return {
@@ -451,6 +493,7 @@ def dormant_ratios(activations: list, tau: float):
 # SAC
 # ---------------------------------------------------------------------------------------------
 NUM_CRITICS = 2  # SAC's clipped double Q
+MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
 NONFINITE_QUANTITIES = ("losses/qf_loss", "losses/q_values", "losses/actor_loss", "losses/alpha_loss")
 
 
@@ -460,7 +503,8 @@ class SAC:
     `initial_state` keeps the parameters as built, so that an SR-SAC reset returns to exactly
     the same initialisation (SR-SAC rebuilds from the same seed)."""
 
-    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device):
+    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device,
+                 target_entropy: Optional[float] = None):
         self.args, self.device = args, device
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high).to(device)
         self.qf = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim).to(device)
@@ -468,7 +512,7 @@ class SAC:
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
-        self.target_entropy = -float(act_dim) if args.target_entropy is None else args.target_entropy
+        self.target_entropy = -float(act_dim) if target_entropy is None else target_entropy  # SAC's -|A| if not given
         # one Adam per network over stacked weights: Adam is elementwise, so this equals one Adam per critic;
         # fused: one kernel per step instead of a dozen passes over the weights
         adam = dict(fused=True, capturable=args.cudagraphs)
@@ -559,11 +603,12 @@ class SAC:
             stats["alpha_loss"] = alpha_loss.detach()
         return stats
 
-    def update(self, data: dict) -> dict:
-        """One gradient update: critics, targets, then actor and temperature."""
+    def update(self, data: dict, with_actor: bool = True) -> dict:
+        """One gradient update: critics, targets, then (`with_actor`) actor and temperature."""
         stats = self.update_critic(data)
         self.update_target()
-        stats.update(self.update_actor(data))
+        if with_actor:
+            stats.update(self.update_actor(data))
         return stats
 
     @torch.no_grad()
@@ -590,12 +635,24 @@ class SAC:
         return out
 
 
-def make_update_step(agent: SAC, rb: ReplayBuffer, args: Args):
-    """One gradient update (sample, critics, targets, actor, temperature) as one function of no
-    arguments, so that it can be compiled or captured as a CUDA graph whole."""
+def reset_is_due(args: Args, updates_since_reset: int, global_step: int) -> bool:
+    """SR-SAC's schedule (its train_parallel.py): at the first check point (every
+    `reset_check_interval` env steps, its evaluation interval) at which more than `reset_interval`
+    updates have passed since the last reset; the count then restarts. With `reset_check_interval` 0:
+    at the end of every env step whose updates reached the next multiple of `reset_interval`."""
+    if not args.reset_interval:
+        return False
+    if args.reset_check_interval == 0:
+        return updates_since_reset >= args.reset_interval
+    return updates_since_reset > args.reset_interval and global_step % args.reset_check_interval == 0
+
+
+def make_update_step(agent: SAC, rb: ReplayBuffer, args: Args, with_actor: bool = True):
+    """One gradient update (sample, critics, targets, and with `with_actor` actor and temperature)
+    as one function of no arguments, so that it can be compiled or captured as a CUDA graph whole."""
 
     def update_step() -> dict:
-        return agent.update(rb.sample(args.batch_size))
+        return agent.update(rb.sample(args.batch_size), with_actor)
 
     if args.compile:
         update_step = torch.compile(update_step)
@@ -651,7 +708,8 @@ def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
 CHECKPOINT_NAME = "checkpoint.pt"
 # flags that may change when a run is resumed; every other flag must match the checkpoint
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs"}
+                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
+                   "run_name"}
 
 
 class CheckpointError(RuntimeError):
@@ -682,11 +740,12 @@ def set_numpy_rng_state(state: list) -> None:
     np.random.set_state((state[0], state[1].numpy(), state[2], state[3], state[4]))
 
 
-def rng_states(env) -> dict:
-    """Python, NumPy and torch generators, and the training env's own (its reset noise and its
-    action space's sampler); the evaluation env is reseeded at every evaluation."""
+def rng_states(env, measure_rng: torch.Generator) -> dict:
+    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
+    (its reset noise and its action space's sampler); the evaluation env is reseeded at every evaluation."""
     version, internal, gauss = random.getstate()
     states = {"python": [version, list(internal), gauss], "numpy": numpy_rng_state(), "torch": torch.get_rng_state(),
+              "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
     if torch.cuda.is_available():
@@ -697,10 +756,12 @@ def rng_states(env) -> dict:
     return states
 
 
-def set_rng_states(states: dict, env) -> None:
+def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
     random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
     set_numpy_rng_state(states["numpy"])
     torch.set_rng_state(states["torch"])
+    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        measure_rng.set_state(states["measure"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
     env.unwrapped.np_random.bit_generator.state = states["env"]
@@ -761,7 +822,7 @@ def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
     merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged[k] for k in current})
+    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
 
 
 def non_finite_parameters(modules: dict) -> list:
@@ -810,9 +871,15 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     configure_rendering(args.capture_video)
-    run_name = os.path.basename(run_dir) if run_dir else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if run_dir:
+        run_name = os.path.basename(run_dir)
+    else:
+        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = run_dir or os.path.join("runs", run_name)
     checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
+    if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
+        raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "
+                              f"--resume {run_dir}, or choose another name")
     try:  # an unwritable run directory fails now, not after hours of training
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, ".write_test"), "w") as f:
@@ -829,37 +896,48 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, os.path.join("videos", run_name),
                         args.max_episode_steps)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    agent = SAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device)
+    resolved = suite_defaults(args, act_dim)
+    learning_starts = resolved["learning_starts"]
+    agent = SAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device, resolved["target_entropy"])
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
+    # measurements draw their replay samples from their own generator: measuring never changes the run
+    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
 
     # the run's counters: all of them go into a checkpoint
-    run = {"global_step": 0, "num_updates": 0, "num_resets": 0, "reset_at_updates": [], "last_eval": float("nan"),
+    run = {"global_step": 0, "num_updates": 0, "actor_updates": 0, "updates_since_reset": 0, "num_resets": 0,
+           "reset_at_updates": [], "reset_steps": [], "last_eval": float("nan"),
            "next_checkpoint": args.checkpoint_interval, "needs_reset": True}
     if checkpoint is not None:
         agent.load_state_dict(checkpoint["agent"])
         rb.load_state_dict(checkpoint["buffer"])
         run.update(checkpoint["run"])
-        set_rng_states(checkpoint["rng"], env)
+        set_rng_states(checkpoint["rng"], env, measure_rng)
         if args.checkpoint_interval:
             run["next_checkpoint"] = (run["global_step"] // args.checkpoint_interval + 1) * args.checkpoint_interval
-    update_step = make_update_step(agent, rb, args)
+    critic_step = make_update_step(agent, rb, args, with_actor=False)
+    critic_and_actor_step = make_update_step(agent, rb, args, with_actor=True)
 
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config=vars(args), name=run_name, save_code=True, id=run_name, resume="allow")
+                   config={**vars(args), **resolved}, name=run_name, save_code=True, id=run_name, resume="allow")
     from torch.utils.tensorboard import SummaryWriter
 
     # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
     writer = SummaryWriter(run_dir, purge_step=run["global_step"] + 1 if checkpoint else None)
-    if checkpoint is None:
-        writer.add_text("hyperparameters", hyperparameter_table(vars(args)))
+    if checkpoint is None:  # the logged hyperparameters include the suite defaults actually used
+        writer.add_text("hyperparameters",
+                        hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
+
+    def log_dormant(data: dict, suffix: str, global_step: int) -> None:
+        for key, value in agent.dormant(data, args.dormant_tau).items():
+            writer.add_scalar(key + suffix, value, global_step)
 
     def checkpoint_state(mid_episode: bool) -> dict:
         return {"format": 1, "script": SCRIPT, "args": vars(args), "agent": agent.state_dict(),
-                "buffer": rb.state_dict(), "rng": rng_states(env), "mid_episode": mid_episode,
+                "buffer": rb.state_dict(), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
                 "run": {**run, "needs_reset": True}}
 
     def write_checkpoint(mid_episode: bool) -> None:
@@ -884,7 +962,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 obs, _ = env.reset(seed=args.seed if global_step == 1 else None)
                 episodic_return, episodic_length, run["needs_reset"] = 0.0, 0, False
             # Act: uniform random during warm-up, then a~ ~ pi(.|s)
-            if global_step <= args.learning_starts:
+            if global_step <= learning_starts:
                 action = env.action_space.sample()
             else:
                 action = agent.actor.act(obs)
@@ -900,19 +978,19 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 writer.add_scalar("charts/episodic_length", episodic_length, global_step)
                 run["needs_reset"] = True
 
-            # Learn: exactly `replay_ratio` gradient updates per env step
-            if global_step > args.learning_starts:
+            # Learn: exactly `replay_ratio` critic updates per env step; the actor and temperature on
+            # every `policy_update_interval`-th of them and on the last one (REDQ's policy delay)
+            if global_step > learning_starts:
                 if sps_origin is None:
                     sps_origin = (time.time(), global_step - 1)
-                for _ in range(args.replay_ratio):
-                    stats = update_step()
-                    run["num_updates"] += 1
-                    if args.reset_interval and run["num_updates"] % args.reset_interval == 0:
-                        agent.reset()  # SR-SAC
-                        run["num_resets"] += 1
-                        run["reset_at_updates"].append(run["num_updates"])
-                        writer.add_scalar("charts/resets", run["num_resets"], global_step)
-                        writer.add_scalar("charts/reset_at_update", run["num_updates"], global_step)
+                for n in range(1, args.replay_ratio + 1):
+                    if n % args.policy_update_interval == 0 or n == args.replay_ratio:
+                        stats = critic_and_actor_step()
+                        run["actor_updates"] += 1
+                    else:
+                        stats = critic_step()
+                run["num_updates"] += args.replay_ratio
+                run["updates_since_reset"] += args.replay_ratio
                 guard_finite(agent, global_step, run["num_updates"], checkpoint_path)
 
                 if global_step % args.log_interval == 0:
@@ -922,12 +1000,13 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                     sps = int((global_step - sps_origin[1]) / max(time.time() - sps_origin[0], 1e-9))
                     writer.add_scalar("charts/SPS", sps, global_step)
                     writer.add_scalar("charts/gradient_updates", run["num_updates"], global_step)
+                    writer.add_scalar("charts/actor_updates", run["actor_updates"], global_step)
                     postfix["SPS"] = sps
                     progress.set_postfix(postfix, refresh=False)
 
+            # measurements see the agent as trained up to this step: before a reset that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                for key, value in agent.dormant(rb.sample(args.dormant_batch_size), args.dormant_tau).items():
-                    writer.add_scalar(key, value, global_step)
+                log_dormant(rb.sample(args.dormant_batch_size, measure_rng), "", global_step)
 
             if args.eval_interval and global_step % args.eval_interval == 0:
                 returns = evaluate(agent.actor, eval_env, args.eval_episodes, args.seed + 10_000 + global_step)
@@ -936,6 +1015,22 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 writer.add_scalar("eval/episodic_return_std", float(np.std(returns)), global_step)
                 postfix["eval"] = f"{run['last_eval']:.1f}"
                 progress.set_postfix(postfix, refresh=False)
+
+            # SR-SAC: the full reset, after this step's measurements (as SR-SAC's code evaluates first)
+            if reset_is_due(args, run["updates_since_reset"], global_step):
+                data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
+                if data is not None:
+                    log_dormant(data, "_before_reset", global_step)
+                agent.reset()
+                if data is not None:  # the same samples: the drop the reset causes
+                    log_dormant(data, "_after_reset", global_step)
+                # the official count restarts at 0; the exact schedule keeps the updates past the multiple
+                run["updates_since_reset"] = 0 if args.reset_check_interval else run["updates_since_reset"] % args.reset_interval
+                run["num_resets"] += 1
+                run["reset_at_updates"].append(run["num_updates"])
+                run["reset_steps"].append(global_step)
+                writer.add_scalar("charts/resets", run["num_resets"], global_step)
+                writer.add_scalar("charts/reset_at_update", run["num_updates"], global_step)
             progress.update(1)
             run["global_step"] = global_step
 
@@ -958,8 +1053,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         env.close()
         eval_env.close()
         writer.close()
-    return {"agent": agent, "buffer": rb, "num_updates": run["num_updates"], "num_resets": run["num_resets"],
-            "reset_at_updates": run["reset_at_updates"], "run_dir": run_dir, "last_eval": run["last_eval"],
+    return {"agent": agent, "buffer": rb, "num_updates": run["num_updates"], "actor_updates": run["actor_updates"],
+            "num_resets": run["num_resets"], "reset_at_updates": run["reset_at_updates"],
+            "reset_steps": run["reset_steps"], "resolved": resolved, "run_dir": run_dir, "last_eval": run["last_eval"],
             "checkpoint_path": checkpoint_path}
 
 

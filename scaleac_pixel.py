@@ -1,8 +1,8 @@
 # Visual ScaleAC (Algorithm 2 of the paper): DrQ-v2 + REDQ in-target minimisation + Shrink & Perturb.
 # Docs: docs/scaleac_pixel.md (Algorithm 2 line by line). Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio".
 #   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
-#   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb
-#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --adaptive-rr
+#   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb --actor-q min
+#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --actor-q min --adaptive-rr
 import contextlib
 import ctypes
 import functools
@@ -30,16 +30,27 @@ SCRIPT = "scaleac_pixel"  # checkpoints name the script that wrote them
 FRAME_SIZE = 84  # DrQ-v2 renders 84x84 RGB
 NONFINITE_QUANTITIES = ("losses/qf_loss", "losses/q_values", "losses/actor_loss")
 RENDER_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL, the default) or libosmesa6 with MUJOCO_GL=osmesa"
-# DrQ-v2's exploration-noise schedules, linear(1.0, 0.1, duration), duration in agent steps by task difficulty
+MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
+# DrQ-v2's difficulty classes (cfgs/task/{easy,medium,hard}.yaml): humanoid is hard, these are easy, the rest medium
 DRQV2_EASY_TASKS = {"cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup", "ball_in_cup-catch",
-                    "finger-spin", "hopper-stand", "pendulum-swingup", "walker-stand", "walker-walk", "reacher-easy"}
+                    "finger-spin", "hopper-stand", "pendulum-swingup", "walker-stand", "walker-walk"}
+# each class's exploration-noise schedule linear(1.0, 0.1, duration), duration in agent steps
 STD_SCHEDULE_STEPS = {"easy": 100_000, "medium": 500_000, "hard": 2_000_000}
+# DrQ-v2's per-task overrides (cfgs/task/<task>.yaml); humanoid's lr and feature_dim are set by domain below
+DRQV2_TASK_OVERRIDES = {
+    "walker-stand": {"n_step": 1, "batch_size": 512},
+    "walker-walk": {"n_step": 1, "batch_size": 512},
+    "walker-run": {"n_step": 1, "batch_size": 512},
+    "quadruped-run": {"buffer_size": 100_000},
+}
 
 
 @dataclass
 class Args:
     exp_name: str = "scaleac_pixel"
     """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
@@ -84,10 +95,10 @@ class Args:
     """override the task's time limit, in agent steps (None = its own: 1000 frames)"""
 
     # DrQ-v2 (Yarats et al. 2022; its official code)
-    buffer_size: int = 1_000_000
-    """replay capacity (transitions); storage grows as it fills, up to this"""
-    batch_size: int = 256
-    """minibatch size of each gradient update"""
+    buffer_size: Optional[int] = None
+    """replay capacity (transitions); storage grows as it fills, up to this (None = DrQ-v2's: 1e6, 1e5 on quadruped-run)"""
+    batch_size: Optional[int] = None
+    """minibatch size of each gradient update (None = DrQ-v2's: 256, 512 on walker-stand/walk/run)"""
     learning_starts: int = 2000
     """agent steps of uniform random actions (4000 seed frames) before the first update"""
     lr: Optional[float] = None
@@ -98,8 +109,8 @@ class Args:
     """width of the two hidden layers of actor and critic heads"""
     gamma: float = 0.99
     """discount factor"""
-    n_step: int = 3
-    """n-step returns"""
+    n_step: Optional[int] = None
+    """n-step returns (None = DrQ-v2's: 3, 1 on walker-stand/walk/run)"""
     tau: float = 0.01
     """target critic update: target <- (1 - tau) * target + tau * online"""
     std_schedule_steps: Optional[int] = None
@@ -114,6 +125,8 @@ class Args:
     """N: critic heads in the ensemble"""
     num_min_critics: int = 2
     """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. 13)"""
+    actor_q: Literal["mean", "min"] = "mean"
+    """how the actor's objective combines the critic heads: their mean (Eq. 15, ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
     replay_ratio: float = 8.0
     """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
     policy_update_interval: int = 1
@@ -208,7 +221,7 @@ def validate_args(args: Args) -> None:
             "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
     require(args.policy_update_interval >= 1, "--policy-update-interval", "an integer >= 1",
             args.policy_update_interval)
-    require(args.n_step >= 1, "--n-step", "an integer >= 1", args.n_step)
+    require(args.n_step is None or args.n_step >= 1, "--n-step", "an integer >= 1 or None (task default)", args.n_step)
     require(args.adaptive_rr_low > 0 and args.adaptive_rr_high > 0, "--adaptive-rr-low/--adaptive-rr-high", "> 0",
             (args.adaptive_rr_low, args.adaptive_rr_high))
     require(args.adaptive_rr_check_episodes >= 1, "--adaptive-rr-check-episodes", "an integer >= 1",
@@ -220,8 +233,10 @@ def validate_args(args: Args) -> None:
     require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
     require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
     require(args.learning_starts >= 0, "--learning-starts", "an integer >= 0", args.learning_starts)
-    require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
-    require(args.buffer_size >= 2, "--buffer-size", "an integer >= 2", args.buffer_size)
+    require(args.batch_size is None or args.batch_size >= 1, "--batch-size", "an integer >= 1 or None (task default)",
+            args.batch_size)
+    require(args.buffer_size is None or args.buffer_size >= 2, "--buffer-size", "an integer >= 2 or None (task default)",
+            args.buffer_size)
     require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
     require(0.0 <= args.tau <= 1.0, "--tau", "in [0, 1]", args.tau)
     require(args.lr is None or args.lr > 0, "--lr", "> 0 or None", args.lr)
@@ -232,6 +247,9 @@ def validate_args(args: Args) -> None:
             "an integer >= 1 or None", args.max_episode_steps)
     require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
     require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
+    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
+                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
+            args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
 
@@ -240,10 +258,14 @@ def task_defaults(args: Args) -> dict:
     """DrQ-v2's per-task settings, resolved from the env id (explicit flags win)."""
     domain = args.env_id.split("-", 1)[0]
     difficulty = "hard" if domain == "humanoid" else ("easy" if args.env_id in DRQV2_EASY_TASKS else "medium")
+    task = {"n_step": 3, "batch_size": 256, "buffer_size": 1_000_000, **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
     return {"difficulty": difficulty,
             "std_schedule_steps": args.std_schedule_steps or STD_SCHEDULE_STEPS[difficulty],
             "lr": args.lr or (8e-5 if domain == "humanoid" else 1e-4),
             "feature_dim": args.feature_dim or (100 if domain == "humanoid" else 50),
+            "n_step": args.n_step or task["n_step"],
+            "batch_size": args.batch_size or task["batch_size"],
+            "buffer_size": args.buffer_size or task["buffer_size"],
             "camera_id": 2 if domain == "quadruped" else 0}
 
 
@@ -475,6 +497,17 @@ def random_shift(images: torch.Tensor, pad: int = 4, shifts: Optional[torch.Tens
 # ---------------------------------------------------------------------------------------------
 # Replay: each frame stored once; stacks and n-step returns rebuilt at sample time
 # ---------------------------------------------------------------------------------------------
+RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
+
+
+def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """Uniform integers in [0, size), `size` a device tensor: no host sync, so it runs inside a CUDA
+    graph while the buffer grows. 62 random bits modulo size favour no index by more than
+    size / 2^62 (2e-12 at 10^7 transitions); float32 `rand() * size` favours some by ~6% at 10^6."""
+    bits = torch.randint(0, 2**RANDOM_BITS, (batch_size,), device=size.device, generator=generator)
+    return bits % size
+
+
 class FrameReplayBuffer:
     """A ring of slots, one per frame. Slot s holds frame f_t of an episode, its position t in
     the episode and, once the next frame has arrived, the action a_t, reward r_t, whether that
@@ -488,7 +521,7 @@ class FrameReplayBuffer:
         self.max_capacity, self.frame_shape, self.act_dim = capacity, tuple(frame_shape), act_dim
         self.frame_stack, self.n_step, self.gamma, self.device = frame_stack, n_step, gamma, device
         self.ptr, self.size, self.version = 0, 0, 0  # version changes when storage is reallocated
-        self.size_tensor = torch.zeros((), dtype=torch.float32, device=device)
+        self.size_tensor = torch.zeros((), dtype=torch.int64, device=device)
         self._allocate(min(capacity, initial_capacity))
 
     def _allocate(self, capacity: int) -> None:
@@ -588,17 +621,16 @@ class FrameReplayBuffer:
             alive = alive & ~self.episode_ends[s] & self.valid[(s + 1) % self.capacity]
         return ret, discount, next_slots
 
-    def sample_slots(self, batch_size: int) -> torch.Tensor:
+    def sample_slots(self, batch_size: int, generator: Optional[torch.Generator] = None) -> torch.Tensor:
         """Uniform over the slots that start a transition, with no host sync: 3B uniform draws,
         keeping the first B valid ones in draw order (graph safe; valid slots are the vast majority)."""
-        candidates = (torch.rand(3 * batch_size, device=self.device) * self.size_tensor).long()
-        candidates = candidates.clamp_(max=self.size_tensor.long() - 1)
+        candidates = uniform_indices(3 * batch_size, self.size_tensor, generator)
         invalid = (~self.valid[candidates]).to(torch.uint8)
         order = torch.argsort(invalid, stable=True)[:batch_size]
         return candidates[order]
 
-    def sample(self, batch_size: int) -> dict:
-        slots = self.sample_slots(batch_size)
+    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None) -> dict:
+        slots = self.sample_slots(batch_size, generator)
         ret, discount, next_slots = self.nstep(slots)
         return {"obs": self.stack(slots), "actions": self.actions[slots], "rewards": ret, "discounts": discount,
                 "next_obs": self.stack(next_slots)}
@@ -747,7 +779,9 @@ class VisualScaleAC:
         """Line 15, Eq. (15): ascend mean_i Q_phi_i(s, mu_theta(s)); the actor sees detached features."""
         self.critic.requires_grad_(False)  # no critic weight gradients in the actor's backward pass
         action = sample_action(self.actor(h.detach()), self.std, self.args.std_clip, noise)
-        actor_loss = -self.critic(h.detach(), action).mean(dim=0).mean()
+        q_values = self.critic(h.detach(), action)  # [N, B]
+        q = q_values.mean(dim=0) if self.args.actor_q == "mean" else q_values.min(dim=0).values  # DrQ-v2: min
+        actor_loss = -q.mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
@@ -790,7 +824,7 @@ def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, wi
     arguments, so that it can be compiled or captured as a CUDA graph whole."""
 
     def update_step() -> dict:
-        data = rb.sample(args.batch_size)  # Line 6: stacks and n-step returns rebuilt here
+        data = rb.sample(agent.resolved["batch_size"])  # Line 6: stacks and n-step returns rebuilt here
         obs, next_obs = data["obs"].float(), data["next_obs"].float()
         if args.augmentation:  # Line 7: independent random shifts of obs and next obs
             obs, next_obs = random_shift(obs), random_shift(next_obs)
@@ -913,7 +947,8 @@ def evaluate(agent: VisualScaleAC, env: PixelDMCEnv, args: Args, seed: int, vide
 CHECKPOINT_NAME = "checkpoint.pt"
 # flags that may change when a run is resumed; every other flag must match the checkpoint
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs"}
+                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
+                   "run_name"}
 
 
 class CheckpointError(RuntimeError):
@@ -944,11 +979,12 @@ def set_numpy_rng_state(state: list) -> None:
     np.random.set_state((state[0], state[1].numpy(), state[2], state[3], state[4]))
 
 
-def rng_states(env) -> dict:
-    """Python, NumPy and torch generators, and the training env's own (the task's reset noise and
-    the action space's sampler); the evaluation env is reseeded at every evaluation."""
+def rng_states(env, measure_rng: torch.Generator) -> dict:
+    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
+    (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation."""
     version, internal, gauss = random.getstate()
     states = {"python": [version, list(internal), gauss], "numpy": numpy_rng_state(), "torch": torch.get_rng_state(),
+              "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
     if torch.cuda.is_available():
@@ -959,10 +995,12 @@ def rng_states(env) -> dict:
     return states
 
 
-def set_rng_states(states: dict, env) -> None:
+def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
     random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
     set_numpy_rng_state(states["numpy"])
     torch.set_rng_state(states["torch"])
+    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        measure_rng.set_state(states["measure"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
     env.unwrapped.np_random.bit_generator.state = states["env"]
@@ -1023,7 +1061,7 @@ def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
     merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged[k] for k in current})
+    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
 
 
 def non_finite_parameters(modules: dict) -> list:
@@ -1099,9 +1137,15 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     resolved = task_defaults(args)
-    run_name = os.path.basename(run_dir) if run_dir else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if run_dir:
+        run_name = os.path.basename(run_dir)
+    else:
+        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = run_dir or os.path.join("runs", run_name)
     checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
+    if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
+        raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "
+                              f"--resume {run_dir}, or choose another name")
     try:  # an unwritable run directory fails now, not after hours of training
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, ".write_test"), "w") as f:
@@ -1120,9 +1164,11 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     obs_shape = (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
     agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)
     # one slot per frame: T steps of an episode take T + 1 slots
-    rb = FrameReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE), act_dim,
-                           args.frame_stack, args.n_step, args.gamma, device)
+    rb = FrameReplayBuffer(min(resolved["buffer_size"], 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
+                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)
     schedule = UpdateSchedule(args)
+    # measurements draw their replay samples from their own generator: measuring never changes the run
+    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
 
     # the run's counters: all of them go into a checkpoint
     run = {"global_step": 0, "num_updates": 0, "actor_updates": 0, "episode": 0, "shrink_perturb_steps": [],
@@ -1132,7 +1178,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         rb.load_state_dict(checkpoint["buffer"])
         schedule.load_state_dict(checkpoint["schedule"])
         run.update(checkpoint["run"])
-        set_rng_states(checkpoint["rng"], env)
+        set_rng_states(checkpoint["rng"], env, measure_rng)
         if args.checkpoint_interval:
             run["next_checkpoint"] = (run["global_step"] // args.checkpoint_interval + 1) * args.checkpoint_interval
     critic_step = make_update_step(agent, rb, args, with_actor=False)
@@ -1151,10 +1197,14 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         writer.add_text("hyperparameters",
                         hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
 
+    def log_dormant(data: dict, suffix: str, global_step: int) -> None:
+        for key, value in agent.dormant(data, args.dormant_tau).items():
+            writer.add_scalar(key + suffix, value, global_step)
+
     def write_checkpoint(mid_episode: bool) -> None:
         guard_finite(agent, run["global_step"], run["num_updates"], checkpoint_path, check_params=True)
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(args), "agent": agent.state_dict(),
-                         "buffer": rb.state_dict(), "schedule": schedule.state_dict(), "rng": rng_states(env),
+                         "buffer": rb.state_dict(), "schedule": schedule.state_dict(), "rng": rng_states(env, measure_rng),
                          "mid_episode": mid_episode, "run": {**run, "needs_reset": True}}, checkpoint_path)
 
     # SIGTERM / SIGINT (pre-emption, Ctrl-C): finish the current agent step, checkpoint, exit
@@ -1232,15 +1282,10 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                     postfix["SPS"] = sps
                     progress.set_postfix(postfix, refresh=False)
 
-            # Lines 18-19: Shrink & Perturb every T_R agent steps
-            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                agent.shrink_perturb(args.shrink_perturb_networks)
-                run["shrink_perturb_steps"].append(global_step)
-                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
-
-            if args.dormant_interval and global_step % args.dormant_interval == 0 and rb.valid.any():
-                for key, value in agent.dormant(rb.sample(args.dormant_batch_size), args.dormant_tau).items():
-                    writer.add_scalar(key, value, global_step)
+            # measurements see the agent as trained up to step t: before an S&P that falls on it
+            measurable = args.dormant_interval and rb.valid.any()
+            if measurable and global_step % args.dormant_interval == 0:
+                log_dormant(rb.sample(args.dormant_batch_size, measure_rng), "", global_step)
 
             if args.eval_interval and global_step % args.eval_interval == 0:
                 video = None
@@ -1254,6 +1299,17 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 writer.add_scalar("eval/episodic_return_std", float(np.std(returns)), global_step)
                 postfix["eval"] = f"{run['last_eval']:.1f}"
                 progress.set_postfix(postfix, refresh=False)
+
+            # Lines 18-19: Shrink & Perturb every T_R agent steps
+            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
+                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
+                if data is not None:
+                    log_dormant(data, "_before_shrink_perturb", global_step)
+                agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
+                if data is not None:  # the same samples: the drop S&P causes
+                    log_dormant(data, "_after_shrink_perturb", global_step)
+                run["shrink_perturb_steps"].append(global_step)
+                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
             progress.update(1)
             run["global_step"] = global_step
 

@@ -1,7 +1,7 @@
 # ScaleAC for state vectors (Algorithm 1 of the paper): REDQ + Shrink & Perturb + random amplitude scaling.
 # Docs: docs/scaleac_state.md (Algorithm 1 line by line). Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio".
 #   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64
-#   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --no-shrink-perturb --no-amplitude-scaling
+#   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --policy-update-interval 20 --no-shrink-perturb --no-amplitude-scaling
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
 import ctypes
@@ -26,6 +26,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log si
 TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
 # REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
 NONFINITE_QUANTITIES = ("losses/qf_loss", "losses/q_values", "losses/actor_loss", "losses/alpha_loss")
+MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 
 
@@ -33,6 +34,8 @@ MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "A
 class Args:
     exp_name: str = "scaleac_state"
     """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
@@ -85,8 +88,8 @@ class Args:
     """Polyak factor of the target critics (Line 12): target <- rho * target + (1 - rho) * online"""
     batch_size: int = 256
     """minibatch size |B| of each gradient update"""
-    learning_starts: int = 5000
-    """the first `learning_starts` env steps take uniform random actions and make no update"""
+    learning_starts: Optional[int] = None
+    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
     policy_lr: float = 3e-4
     """Adam learning rate of the actor"""
     q_lr: float = 3e-4
@@ -192,7 +195,8 @@ def validate_args(args: Args) -> None:
     require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
     require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
     require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
-    require(args.learning_starts >= 0, "--learning-starts", "an integer >= 0", args.learning_starts)
+    require(args.learning_starts is None or args.learning_starts >= 0, "--learning-starts",
+            "an integer >= 0 or None (suite default)", args.learning_starts)
     require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
     require(args.buffer_size >= 1, "--buffer-size", "an integer >= 1", args.buffer_size)
     require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
@@ -203,14 +207,19 @@ def validate_args(args: Args) -> None:
             "an integer >= 1 or None", args.max_episode_steps)
     require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
     require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
+    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
+                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
+            args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
     check_env_id(args.env_id)
 
 
 def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
-    """Appendix C's suite-dependent settings, resolved from the env id (explicit flags win)."""
+    """Appendix C's suite-dependent settings, and those of the codebase the paper ran each suite on
+    (MuJoCo: REDQ's, DMC: SR-SAC's; Appendix B), resolved from the env id (explicit flags win)."""
     is_dmc = dmc_task(args.env_id) is not None
+    learning_starts = args.learning_starts if args.learning_starts is not None else (10_000 if is_dmc else 5000)
     networks = args.shrink_perturb_networks
     if networks == "auto":
         networks = "critic+actor" if is_dmc else "critic"
@@ -221,7 +230,7 @@ def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
             target_entropy = -act_dim / 2.0  # SR-SAC's DMC setting
         else:
             target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
-    return {"suite": "dmc" if is_dmc else "mujoco", "policy_update_interval": interval,
+    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "policy_update_interval": interval,
             "shrink_perturb_networks": networks, "target_entropy": target_entropy}
 
 
@@ -410,6 +419,17 @@ class Actor(nn.Module):
 # ---------------------------------------------------------------------------------------------
 # Replay buffer: preallocated tensors on the training device, so sampling is one gather per field
 # ---------------------------------------------------------------------------------------------
+RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
+
+
+def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    """Uniform integers in [0, size), `size` a device tensor: no host sync, so it runs inside a CUDA
+    graph while the buffer grows. 62 random bits modulo size favour no index by more than
+    size / 2^62 (2e-12 at 10^7 transitions); float32 `rand() * size` favours some by ~6% at 10^6."""
+    bits = torch.randint(0, 2**RANDOM_BITS, (batch_size,), device=size.device, generator=generator)
+    return bits % size
+
+
 class ReplayBuffer:
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, device):
         self.capacity, self.device = capacity, device
@@ -421,7 +441,7 @@ class ReplayBuffer:
         self.terminations = torch.empty((capacity,), dtype=torch.float32, device=device)
         self.ptr, self.size = 0, 0
         # the fill level as a device tensor, so that sampling inside a CUDA graph sees it grow
-        self.size_tensor = torch.zeros((), dtype=torch.float32, device=device)
+        self.size_tensor = torch.zeros((), dtype=torch.int64, device=device)
 
     def add(self, obs, action, reward: float, next_obs, terminated: bool) -> None:
         """Store (s, a, r, s', terminated). Actions are stored in [-1, 1]. A truncation is stored
@@ -458,10 +478,9 @@ class ReplayBuffer:
         self.ptr, self.size = ptr, size
         self.size_tensor.fill_(self.size)
 
-    def sample(self, batch_size: int) -> dict:
-        """Uniform indices in [0, size), drawn on the device from the device-side size (graph safe)."""
-        idx = (torch.rand(batch_size, device=self.device) * self.size_tensor).long()
-        return self.gather(idx.clamp_(max=self.size_tensor.long() - 1))
+    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None) -> dict:
+        """A minibatch of transitions drawn uniformly (with replacement) from the filled part."""
+        return self.gather(uniform_indices(batch_size, self.size_tensor, generator))
 
     def gather(self, idx: torch.Tensor) -> dict:
         return {
@@ -748,7 +767,8 @@ def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
 CHECKPOINT_NAME = "checkpoint.pt"
 # flags that may change when a run is resumed; every other flag must match the checkpoint
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs"}
+                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
+                   "run_name"}
 
 
 class CheckpointError(RuntimeError):
@@ -779,11 +799,12 @@ def set_numpy_rng_state(state: list) -> None:
     np.random.set_state((state[0], state[1].numpy(), state[2], state[3], state[4]))
 
 
-def rng_states(env) -> dict:
-    """Python, NumPy and torch generators, and the training env's own (its reset noise and its
-    action space's sampler); the evaluation env is reseeded at every evaluation."""
+def rng_states(env, measure_rng: torch.Generator) -> dict:
+    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
+    (its reset noise and its action space's sampler); the evaluation env is reseeded at every evaluation."""
     version, internal, gauss = random.getstate()
     states = {"python": [version, list(internal), gauss], "numpy": numpy_rng_state(), "torch": torch.get_rng_state(),
+              "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
     if torch.cuda.is_available():
@@ -794,10 +815,12 @@ def rng_states(env) -> dict:
     return states
 
 
-def set_rng_states(states: dict, env) -> None:
+def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
     random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
     set_numpy_rng_state(states["numpy"])
     torch.set_rng_state(states["torch"])
+    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        measure_rng.set_state(states["measure"])
     if "cuda" in states and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(states["cuda"])
     env.unwrapped.np_random.bit_generator.state = states["env"]
@@ -858,7 +881,7 @@ def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
     merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged[k] for k in current})
+    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
 
 
 def non_finite_parameters(modules: dict) -> list:
@@ -907,9 +930,15 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     configure_rendering(args.capture_video)
-    run_name = os.path.basename(run_dir) if run_dir else f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    if run_dir:
+        run_name = os.path.basename(run_dir)
+    else:
+        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     run_dir = run_dir or os.path.join("runs", run_name)
     checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
+    if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
+        raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "
+                              f"--resume {run_dir}, or choose another name")
     try:  # an unwritable run directory fails now, not after hours of training
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, ".write_test"), "w") as f:
@@ -931,6 +960,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                     resolved["target_entropy"])
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
+    learning_starts = resolved["learning_starts"]
+    # measurements draw their replay samples from their own generator: measuring never changes the run
+    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
 
     # the run's counters: all of them go into a checkpoint
     run = {"global_step": 0, "critic_updates": 0, "actor_updates": 0, "shrink_perturb_steps": [],
@@ -939,7 +971,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         agent.load_state_dict(checkpoint["agent"])
         rb.load_state_dict(checkpoint["buffer"])
         run.update(checkpoint["run"])
-        set_rng_states(checkpoint["rng"], env)
+        set_rng_states(checkpoint["rng"], env, measure_rng)
         if args.checkpoint_interval:
             run["next_checkpoint"] = (run["global_step"] // args.checkpoint_interval + 1) * args.checkpoint_interval
 
@@ -956,10 +988,14 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         writer.add_text("hyperparameters",
                         hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
 
+    def log_dormant(data: dict, suffix: str, global_step: int) -> None:
+        for key, value in agent.dormant(data, args.dormant_tau).items():
+            writer.add_scalar(key + suffix, value, global_step)
+
     def write_checkpoint(mid_episode: bool) -> None:
         guard_finite(agent, run["global_step"], run["critic_updates"], checkpoint_path, check_params=True)
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(args), "agent": agent.state_dict(),
-                         "buffer": rb.state_dict(), "rng": rng_states(env), "mid_episode": mid_episode,
+                         "buffer": rb.state_dict(), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
                          "run": {**run, "needs_reset": True}}, checkpoint_path)
 
     # SIGTERM / SIGINT (pre-emption, Ctrl-C): finish the current env step, checkpoint, exit
@@ -980,7 +1016,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 obs, _ = env.reset(seed=args.seed if global_step == 1 else None)
                 episodic_return, episodic_length, run["needs_reset"] = 0.0, 0, False
             # Line 3: a_t ~ pi_theta(.|s_t) (uniform random during warm-up)
-            if global_step <= args.learning_starts:
+            if global_step <= learning_starts:
                 action = env.action_space.sample()
             else:
                 action = agent.actor.act(obs)
@@ -997,7 +1033,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 run["needs_reset"] = True
 
             # Lines 5-17: N_RR critic updates, the actor every T_theta of them
-            if global_step > args.learning_starts:
+            if global_step > learning_starts:
                 if sps_origin is None:
                     sps_origin = (time.time(), global_step - 1)
                 n_critic, n_actor, stats = updates_for_one_env_step(agent, rb, args, resolved["policy_update_interval"])
@@ -1015,15 +1051,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                     postfix["SPS"] = sps
                     progress.set_postfix(postfix, refresh=False)
 
-            # Lines 18-19: Shrink & Perturb every T_R env steps
-            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                agent.shrink_perturb(resolved["shrink_perturb_networks"])
-                run["shrink_perturb_steps"].append(global_step)
-                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
-
+            # measurements see the agent as trained up to step t: before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                for key, value in agent.dormant(rb.sample(args.dormant_batch_size), args.dormant_tau).items():
-                    writer.add_scalar(key, value, global_step)
+                log_dormant(rb.sample(args.dormant_batch_size, measure_rng), "", global_step)
 
             if args.eval_interval and global_step % args.eval_interval == 0:
                 returns = evaluate(agent.actor, eval_env, args.eval_episodes, args.seed + 10_000 + global_step)
@@ -1032,6 +1062,17 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 writer.add_scalar("eval/episodic_return_std", float(np.std(returns)), global_step)
                 postfix["eval"] = f"{run['last_eval']:.1f}"
                 progress.set_postfix(postfix, refresh=False)
+
+            # Lines 18-19: Shrink & Perturb every T_R env steps
+            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
+                data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
+                if data is not None:
+                    log_dormant(data, "_before_shrink_perturb", global_step)
+                agent.shrink_perturb(resolved["shrink_perturb_networks"])  # Line 19
+                if data is not None:  # the same samples: the drop S&P causes
+                    log_dormant(data, "_after_shrink_perturb", global_step)
+                run["shrink_perturb_steps"].append(global_step)
+                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
             progress.update(1)
             run["global_step"] = global_step
 

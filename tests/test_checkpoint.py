@@ -50,7 +50,7 @@ def run_dir_of(cwd, exp_name):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("script_name, extra", [("sac_rr.py", ["--reset-interval", "500"]),
+@pytest.mark.parametrize("script_name, extra", [("sac_rr.py", ["--reset-interval", "500", "--reset-check-interval", "100"]),
                                                  ("scaleac_state.py", ["--shrink-perturb-interval", "300",
                                                                        "--num-critics", "5"])])
 def test_sigkill_and_resume_is_bit_identical(tmp_path, script_path, script_name, extra):

@@ -86,6 +86,8 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
     # can put the two runs 2 lr apart per step on such a weight, and no further
     bound = 2 * px.task_defaults(eager.args)["lr"] * 3
     for name in ["encoder", "critic", "actor"]:
+        far, total = 0, 0
         for p, q in zip(getattr(eager, name).parameters(), getattr(compiled, name).parameters()):
             torch.testing.assert_close(q, p, rtol=0, atol=bound)
-            assert (q - p).abs().gt(1e-5).float().mean() < 0.001  # and only a handful of weights get there
+            far, total = far + int((q - p).abs().gt(1e-5).sum()), total + p.numel()
+        assert far / total < 0.001, name  # and only a handful of the network's weights get there

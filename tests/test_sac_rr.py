@@ -150,13 +150,7 @@ def test_reset_restores_initial_parameters_and_optimizer_state():
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("replay_ratio", [1, 3])
-def test_reset_fires_at_the_interval(replay_ratio):
-    out = sac_rr.train(tiny_args(total_timesteps=230, learning_starts=200, replay_ratio=replay_ratio, reset_interval=7),
-                       run_dir=None)
-    total = 30 * replay_ratio
-    assert out["num_updates"] == total
-    assert out["reset_at_updates"] == list(range(7, total + 1, 7))
+# the reset schedule itself (SR-SAC's and the exact one): tests/test_faithful.py
 
 
 # ------------------------------------------------------------------------------------------
@@ -286,6 +280,7 @@ def test_known_ids_pass():
 def test_smoke_cli_hopper(tmp_path, script_path):
     cmd = [sys.executable, script_path("sac_rr.py"), "--env-id", "Hopper-v5", "--total-timesteps", "400",
            "--learning-starts", "300", "--batch-size", "64", "--replay-ratio", "2", "--reset-interval", "50",
+           "--reset-check-interval", "20",
            "--eval-interval", "400", "--eval-episodes", "1", "--dormant-interval", "350", "--log-interval", "50",
            "--num-threads", "1"]
     result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
@@ -297,14 +292,15 @@ def test_smoke_cli_hopper(tmp_path, script_path):
                 "dormant/actor", "dormant/critic_layer1", "dormant/actor_layer2", "charts/resets"]:
         assert tag in scalars, tag
     assert scalars["charts/gradient_updates"][-1] == (400, 200.0)
-    assert scalars["charts/resets"][-1][1] == 4.0
+    # more than 50 updates since the last reset at a multiple of 20 steps: steps 340 and 380
+    assert scalars["charts/resets"] == [(340, 1.0), (380, 2.0)]
 
 
 @pytest.mark.slow
 def test_smoke_dmc_with_video(tmp_path, monkeypatch, rendering):
     monkeypatch.chdir(tmp_path)
     out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=300, learning_starts=250, replay_ratio=2,
-                                 reset_interval=40, eval_interval=300, eval_episodes=1, dormant_interval=300,
+                                 reset_interval=40, reset_check_interval=0, eval_interval=300, eval_episodes=1, dormant_interval=300,
                                  max_episode_steps=50, capture_video=True))
     scalars = read_scalars(out["run_dir"])
     for tag in ["eval/episodic_return", "dormant/critic", "losses/qf_loss", "charts/resets"]:

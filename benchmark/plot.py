@@ -1,0 +1,349 @@
+"""The paper's kinds of figures from many runs, and the plotted numbers as a Markdown table.
+
+    # return and critic dormant ratio against env steps, one line per method (Figures 1-4, 6)
+    python benchmark/plot.py benchmark/results/fig1_cpu --kind curves --metric eval/episodic_return dormant/critic \\
+        --label replay_ratio --out docs/figures/fig1_cpu --table-steps 10000 20000
+    # final return against replay ratio (Figure 5), ablation bars (Figure 6), sensitivity (Appendix F)
+    python benchmark/plot.py DIR --kind final-vs-rr --metric eval/episodic_return --out docs/figures/fig5
+    python benchmark/plot.py DIR --kind ablation --metric eval/episodic_return --out docs/figures/fig6
+    python benchmark/plot.py DIR --kind sensitivity --metric eval/episodic_return --out docs/figures/alpha
+
+Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
+seed, variant, commit, machine) and either `scalars.csv` or TensorBoard event files (read with
+tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
+vary). A curve is the mean over seeds with a 95% bootstrap confidence band (resampling seeds);
+with `--aggregate iqm` several tasks are pooled into the interquartile mean with rliable's
+stratified bootstrap intervals (scores normalised per task by the best group mean at that step).
+Figures are written as PNG and PDF, with the runs' commits, machines and seeds in the PNG's
+metadata and in `{out}.json`.
+"""
+import argparse
+import glob
+import json
+import os
+import sys
+from collections import defaultdict
+
+import numpy as np
+
+BOOTSTRAP_SAMPLES = 2000
+CONFIDENCE = 0.95
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading runs
+# ---------------------------------------------------------------------------------------------
+def find_runs(paths: list) -> list:
+    """Every run directory (one holding run.json) under the given paths."""
+    found = set()
+    for path in paths:
+        if os.path.exists(os.path.join(path, "run.json")):
+            found.add(os.path.abspath(path))
+        for info in glob.glob(os.path.join(path, "**", "run.json"), recursive=True):
+            found.add(os.path.dirname(os.path.abspath(info)))
+    return sorted(found)
+
+
+def read_scalars(run_dir: str) -> dict:
+    """{tag: (steps, values)}, from scalars.csv when there is one, else the event files (tbparse)."""
+    csv = os.path.join(run_dir, "scalars.csv")
+    if os.path.exists(csv):
+        import pandas as pd
+
+        frame = pd.read_csv(csv)
+    else:
+        from tbparse import SummaryReader
+
+        frame = SummaryReader(run_dir, pivot=False).scalars
+    out = {}
+    for tag, rows in frame.groupby("tag", sort=False):
+        rows = rows.drop_duplicates("step", keep="last").sort_values("step")
+        out[tag] = (rows["step"].to_numpy(np.int64), rows["value"].to_numpy(np.float64))
+    return out
+
+
+def load_runs(paths: list) -> list:
+    runs = []
+    for run_dir in find_runs(paths):
+        with open(os.path.join(run_dir, "run.json")) as f:
+            info = json.load(f)
+        if not info.get("finished", True):
+            continue
+        runs.append({**info, "dir": run_dir, "scalars": read_scalars(run_dir)})
+    return runs
+
+
+def label_of(run: dict, by: str) -> str:
+    if by == "method":
+        return run["method"]
+    if by == "replay_ratio":
+        return f"{run['method']} RR {run['replay_ratio']:g}"
+    if by == "variant":
+        return f"{run['method']} {run.get('variant') or 'default'}"
+    return f"{run['method']} RR {run['replay_ratio']:g}" + (f" {run['variant']}" if run.get("variant") else "")
+
+
+def default_label(runs: list) -> str:
+    ratios = {r["replay_ratio"] for r in runs}
+    variants = {r.get("variant", "") for r in runs}
+    if len(ratios) > 1 and len(variants) > 1:
+        return "all"
+    return "replay_ratio" if len(ratios) > 1 else ("variant" if len(variants) > 1 else "method")
+
+
+def group(runs: list, by: str) -> dict:
+    """{(env_id, label): [run, ...]} in first-seen order."""
+    groups = defaultdict(list)
+    for run in runs:
+        groups[(run["env_id"], label_of(run, by))].append(run)
+    return dict(groups)
+
+
+def aligned(runs: list, metric: str):
+    """(steps, values [seeds, steps]) on the steps every run of the group logged."""
+    series = [r["scalars"][metric] for r in runs if metric in r["scalars"]]
+    if not series:
+        return np.zeros(0, np.int64), np.zeros((0, 0))
+    steps = series[0][0]
+    for s, _ in series[1:]:
+        steps = np.intersect1d(steps, s)
+    values = np.stack([v[np.searchsorted(s, steps)] for s, v in series])
+    return steps, values
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics
+# ---------------------------------------------------------------------------------------------
+def mean_and_ci(values: np.ndarray, seed: int = 0):
+    """Mean over seeds (axis 0) and its 95% percentile-bootstrap interval, per column."""
+    values = np.atleast_2d(values)
+    mean = values.mean(axis=0)
+    if values.shape[0] < 2:
+        return mean, mean.copy(), mean.copy()
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, values.shape[0], (BOOTSTRAP_SAMPLES, values.shape[0]))
+    means = values[picks].mean(axis=1)  # [samples, columns]
+    tail = (1.0 - CONFIDENCE) / 2 * 100
+    return mean, np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+
+
+def iqm_and_ci(score_matrix: np.ndarray, seed: int = 0):
+    """IQM over runs x tasks with rliable's stratified bootstrap interval."""
+    from rliable import library as rly
+    from rliable import metrics
+
+    np.random.seed(seed)  # rliable draws from NumPy's global generator
+    point, interval = rly.get_interval_estimates({"g": score_matrix}, lambda x: np.array([metrics.aggregate_iqm(x)]),
+                                                 reps=BOOTSTRAP_SAMPLES, confidence_interval_size=CONFIDENCE)
+    return float(point["g"][0]), float(interval["g"][0, 0]), float(interval["g"][1, 0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Figures
+# ---------------------------------------------------------------------------------------------
+def provenance(runs: list) -> dict:
+    return {"runs": len(runs),
+            "commits": sorted({r.get("commit", "unknown") for r in runs}),
+            "machines": sorted({r.get("machine", "unknown") for r in runs}),
+            "seeds": sorted({int(r["seed"]) for r in runs}),
+            "commands": sorted({f"{r.get('script', '?')} {r.get('first_command', r.get('command', ''))}" for r in runs})}
+
+
+def save(fig, out: str, meta: dict, command: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
+    text = json.dumps({**meta, "plot_command": command})
+    fig.savefig(f"{out}.png", dpi=120, bbox_inches="tight", metadata={"Description": text})
+    fig.savefig(f"{out}.pdf", bbox_inches="tight", metadata={"Subject": text[:2000]})
+    with open(f"{out}.json", "w") as f:
+        json.dump({**meta, "plot_command": command}, f, indent=1)
+    print(f"wrote {out}.png, {out}.pdf, {out}.json")
+
+
+def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = group(runs, by)
+    envs = ["all tasks (IQM)"] if aggregate == "iqm" else list(dict.fromkeys(env for env, _ in groups))
+    fig, axes = plt.subplots(len(metrics_), len(envs), figsize=(4.5 * len(envs), 3.2 * len(metrics_)), squeeze=False)
+    plotted = {}
+    for row, metric in enumerate(metrics_):
+        if aggregate == "iqm":
+            for label in dict.fromkeys(lbl for _, lbl in groups):
+                steps, mean, low, high = aggregate_curve(groups, label, metric)
+                plotted[(metric, envs[0], label)] = (steps, mean, low, high, None)
+        else:
+            for (env, label), members in groups.items():
+                steps, values = aligned(members, metric)
+                if steps.size:
+                    plotted[(metric, env, label)] = (steps, *mean_and_ci(values), values.shape[0])
+        for col, env in enumerate(envs):
+            ax = axes[row][col]
+            for (m, e, label), (steps, mean, low, high, n) in plotted.items():
+                if m == metric and e == env:
+                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})")
+                    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+            ax.set_title(env if row == 0 else "")
+            ax.set_xlabel("env steps")
+            ax.set_ylabel(metric)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig, plotted
+
+
+def aggregate_curve(groups: dict, label: str, metric: str):
+    """IQM over (seeds x tasks) at each step the group's tasks share, scores normalised per task by
+    the best group mean there."""
+    per_env = {env: aligned(members, metric) for (env, lbl), members in groups.items() if lbl == label}
+    steps = None
+    for s, _ in per_env.values():
+        steps = s if steps is None else np.intersect1d(steps, s)
+    best = {}
+    for (env, lbl), members in groups.items():
+        s, v = aligned(members, metric)
+        if s.size:
+            best[env] = np.maximum(best.get(env, -np.inf), np.abs(v.mean(axis=0)[np.searchsorted(s, steps)]).max())
+    seeds = min(v.shape[0] for _, v in per_env.values())
+    mean, low, high = [], [], []
+    for step in steps:
+        matrix = np.stack([v[:seeds, np.searchsorted(s, step)] / max(best[env], 1e-12)
+                           for env, (s, v) in per_env.items()], axis=1)  # [runs, tasks]
+        point, lo, hi = iqm_and_ci(matrix)
+        mean.append(point), low.append(lo), high.append(hi)
+    return steps, np.array(mean), np.array(low), np.array(high)
+
+
+def final_values(members: list, metric: str, last: int):
+    """Per seed: the mean of the metric's last `last` logged points (on the common steps)."""
+    steps, values = aligned(members, metric)
+    return values[:, -last:].mean(axis=1), (int(steps[-1]) if steps.size else 0)
+
+
+def plot_final(runs: list, metric: str, kind: str, last: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    envs = list(dict.fromkeys(r["env_id"] for r in runs))
+    fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.2), squeeze=False)
+    table = {}
+    for col, env in enumerate(envs):
+        ax = axes[0][col]
+        env_runs = [r for r in runs if r["env_id"] == env]
+        if kind == "final-vs-rr":
+            for method in dict.fromkeys(r["method"] for r in env_runs):
+                ratios = sorted({r["replay_ratio"] for r in env_runs if r["method"] == method})
+                stats = []
+                for ratio in ratios:
+                    members = [r for r in env_runs if r["method"] == method and r["replay_ratio"] == ratio]
+                    finals, step = final_values(members, metric, last)
+                    mean, low, high = (float(x[0]) for x in mean_and_ci(finals[:, None]))
+                    stats.append((mean, low, high))
+                    table[(env, f"{method} RR {ratio:g}")] = (mean, low, high, len(finals), step)
+                mean, low, high = (np.array(x) for x in zip(*stats))
+                ax.errorbar(ratios, mean, yerr=[mean - low, high - mean], marker="o", capsize=3, label=method)
+            ax.set_xscale("log", base=2)
+            ax.set_xlabel("replay ratio")
+        else:
+            by = "method" if kind == "ablation" else "variant"
+            labels, stats = [], []
+            for (e, label), members in group(env_runs, by).items():
+                finals, step = final_values(members, metric, last)
+                mean, low, high = (float(x[0]) for x in mean_and_ci(finals[:, None]))
+                labels.append(label), stats.append((mean, low, high))
+                table[(env, label)] = (mean, low, high, len(finals), step)
+            mean, low, high = (np.array(x) for x in zip(*stats))
+            ax.bar(range(len(labels)), mean, yerr=[mean - low, high - mean], capsize=3)
+            ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right", fontsize=8)
+        ax.set_title(env)
+        ax.set_ylabel(f"{metric} (last {last} points)")
+        ax.grid(alpha=0.3)
+        if kind == "final-vs-rr":
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    return fig, table
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+def fmt(mean, low, high, n) -> str:
+    return f"{mean:.4g} [{low:.4g}, {high:.4g}] (n={n})" if n else f"{mean:.4g} [{low:.4g}, {high:.4g}]"
+
+
+def curves_table(plotted: dict, metric: str, table_steps: list) -> str:
+    envs = list(dict.fromkeys(e for m, e, _ in plotted if m == metric))
+    labels = list(dict.fromkeys(lbl for m, _, lbl in plotted if m == metric))
+    lines = [f"**{metric}**: mean over seeds [95% bootstrap CI] at each step", "",
+             "| task | step | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+    for env in envs:
+        for step in table_steps:
+            cells = []
+            for label in labels:
+                entry = plotted.get((metric, env, label))
+                hit = None if entry is None else np.nonzero(entry[0] == step)[0]
+                if entry is None or not hit.size:
+                    cells.append("-")
+                else:
+                    i = hit[0]
+                    cells.append(fmt(entry[1][i], entry[2][i], entry[3][i], entry[4]))
+            lines.append(f"| {env} | {step} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def final_table(table: dict, metric: str, last: int) -> str:
+    labels = list(dict.fromkeys(lbl for _, lbl in table))
+    envs = list(dict.fromkeys(e for e, _ in table))
+    lines = [f"**{metric}**, mean of the last {last} logged points per seed: mean over seeds [95% bootstrap CI]", "",
+             "| task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
+    for env in envs:
+        cells = [fmt(*table[(env, lbl)][:4]) + f" @ {table[(env, lbl)][4]}" if (env, lbl) in table else "-"
+                 for lbl in labels]
+        lines.append(f"| {env} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("paths", nargs="+", help="run directories, or folders holding them (searched recursively)")
+    parser.add_argument("--kind", choices=["curves", "final-vs-rr", "ablation", "sensitivity"], default="curves")
+    parser.add_argument("--metric", nargs="+", default=["eval/episodic_return"], help="TensorBoard tags")
+    parser.add_argument("--label", choices=["method", "replay_ratio", "variant", "all"],
+                        help="what tells the curves apart (default: whatever varies)")
+    parser.add_argument("--methods", nargs="+", help="only these methods")
+    parser.add_argument("--aggregate", choices=["none", "iqm"], default="none",
+                        help="iqm: pool the tasks (rliable's stratified bootstrap)")
+    parser.add_argument("--last", type=int, default=1, help="final value: mean of each run's last K logged points")
+    parser.add_argument("--table-steps", nargs="+", type=int, default=[], help="steps of the Markdown table (curves)")
+    parser.add_argument("--out", required=True, help="output path without extension (.png, .pdf, .json are written)")
+    args = parser.parse_args(argv)
+    runs = load_runs(args.paths)
+    if args.methods:
+        runs = [r for r in runs if r["method"] in args.methods]
+    if not runs:
+        sys.exit(f"error: no finished runs (a run.json beside scalars.csv or event files) under {', '.join(args.paths)}")
+    command = "python benchmark/plot.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    meta = provenance(runs)
+    if args.kind == "curves":
+        fig, plotted = plot_curves(runs, args.metric, args.label or default_label(runs), args.aggregate)
+        save(fig, args.out, meta, command)
+        for metric in args.metric:
+            steps = args.table_steps or sorted({int(s[-1]) for (m, _, _), (s, *_) in plotted.items() if m == metric})
+            print(curves_table(plotted, metric, steps))
+            print()
+    else:
+        fig, table = plot_final(runs, args.metric[0], args.kind, args.last)
+        save(fig, args.out, meta, command)
+        print(final_table(table, args.metric[0], args.last))
+    print(f"\nruns: {meta['runs']}; seeds: {meta['seeds']}; commits: {', '.join(meta['commits'])}; "
+          f"machines: {'; '.join(meta['machines'])}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

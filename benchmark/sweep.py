@@ -1,0 +1,343 @@
+"""Grids of runs of the three scripts, on Slurm (submitit job arrays) or on this machine (submitit's
+local executor, a bounded number of runs at a time).
+
+    # every command of a grid, nothing run
+    python benchmark/sweep.py --methods scaleac redq --env-ids Hopper-v5 --replay-ratios 8 32 --seeds 1 2 3 --dry-run
+    # on this machine, two runs at a time, one torch thread each
+    python benchmark/sweep.py --grid benchmark/grids/fig1_cpu.json --out benchmark/results/fig1_cpu --parallel 2
+    # on Slurm, one job array
+    python benchmark/sweep.py --grid my_grid.json --out /scratch/me/sweep --executor slurm --partition gpu --gpus 1
+
+A grid point is (method, env id, replay ratio, seed, variant). Its run directory is
+`{out}/runs/{method}__{env}__rr{ratio}__s{seed}[__{variant}]` (the scripts' `--run-name`), so a
+sweep started again skips the points that finished and resumes the others from their checkpoints.
+A finished run gets two small files beside its event file: `scalars.csv` (every logged scalar:
+tag, step, value) and `run.json` (the command, the commit, the machine, the wall time), which are
+all `benchmark/plot.py` needs and all a results folder has to keep.
+
+On Slurm, pre-emption and time limits are handled by submitit's checkpointing: the job forwards
+SIGTERM to the script (which writes a checkpoint at the end of the current env step) and is
+requeued, and the requeued job resumes the run.
+"""
+import argparse
+import json
+import os
+import platform
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Optional
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# method name -> (script, flags): each baseline exactly as the README's table of presets gives it
+METHODS = {
+    "sac": ("sac_rr.py", []),
+    "sac-critic-rr": ("sac_rr.py", ["--policy-update-interval", "20"]),  # Figure 1: critic RR as Chen et al.
+    "sr-sac": ("sac_rr.py", ["--reset-interval", "2560000"]),
+    "redq": ("scaleac_state.py", ["--policy-update-interval", "20", "--no-shrink-perturb", "--no-amplitude-scaling"]),
+    "scaleac": ("scaleac_state.py", []),
+    "scaleac-no-sp": ("scaleac_state.py", ["--no-shrink-perturb"]),
+    "scaleac-no-ras": ("scaleac_state.py", ["--no-amplitude-scaling"]),
+    "visual-scaleac": ("scaleac_pixel.py", []),
+    "drqv2": ("scaleac_pixel.py", ["--num-critics", "2", "--no-shrink-perturb", "--actor-q", "min"]),
+    "adaptive-rr": ("scaleac_pixel.py", ["--num-critics", "2", "--no-shrink-perturb", "--actor-q", "min",
+                                         "--adaptive-rr"]),
+}
+CHECKPOINT_NAME = "checkpoint.pt"
+SCALARS_NAME, RUN_INFO_NAME = "scalars.csv", "run.json"
+
+
+@dataclass
+class Point:
+    """One run of the grid."""
+    method: str
+    env_id: str
+    replay_ratio: float
+    seed: int
+    variant: str = ""
+    variant_flags: list = field(default_factory=list)
+    flags: list = field(default_factory=list)  # flags every point of the grid gets
+
+    @property
+    def name(self) -> str:
+        name = f"{self.method}__{self.env_id}__rr{self.replay_ratio:g}__s{self.seed}"
+        return f"{name}__{self.variant}" if self.variant else name
+
+    @property
+    def script(self) -> str:
+        return METHODS[self.method][0]
+
+    def argv(self, threads: int) -> list:
+        """The script's flags: the method's, the grid point's, the grid's, then the variant's."""
+        ratio = f"{self.replay_ratio:g}"
+        if self.script != "scaleac_pixel.py":
+            ratio = str(int(self.replay_ratio))
+        argv = [*METHODS[self.method][1], "--env-id", self.env_id, "--replay-ratio", ratio, "--seed", str(self.seed),
+                *self.flags, *self.variant_flags, "--run-name", self.name, "--no-progress-bar"]
+        if threads:
+            argv += ["--num-threads", str(threads)]
+        return argv
+
+
+def expand_grid(grid: dict) -> list:
+    """Every point of a grid {methods, env_ids, replay_ratios, seeds, flags, variants}."""
+    unknown = [m for m in grid["methods"] if m not in METHODS]
+    if unknown:
+        raise ValueError(f"--methods: unknown {', '.join(unknown)}; known: {', '.join(METHODS)}")
+    for key in ("env_ids", "replay_ratios", "seeds"):
+        if not grid.get(key):
+            raise ValueError(f"--{key.replace('_', '-')}: give at least one value")
+    variants = grid.get("variants") or {"": []}
+    flags = grid.get("flags") or []
+    if isinstance(flags, str):
+        flags = shlex.split(flags)
+    return [Point(method, env_id, float(ratio), int(seed), label, shlex.split(v) if isinstance(v, str) else list(v),
+                  list(flags))
+            for method in grid["methods"] for env_id in grid["env_ids"] for ratio in grid["replay_ratios"]
+            for label, v in variants.items() for seed in grid["seeds"]]
+
+
+def run_dir_of(out: str, point: Point) -> str:
+    return os.path.join(out, "runs", point.name)
+
+
+def is_finished(run_dir: str) -> bool:
+    info = os.path.join(run_dir, RUN_INFO_NAME)
+    if not (os.path.exists(info) and os.path.exists(os.path.join(run_dir, SCALARS_NAME))):
+        return False
+    with open(info) as f:
+        return bool(json.load(f).get("finished"))
+
+
+def command(point: Point, out: str, threads: int) -> list:
+    """The command that runs (or, when its checkpoint exists, resumes) a point, from `out`."""
+    script = os.path.join(ROOT, point.script)
+    run_dir = run_dir_of(out, point)
+    if os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):
+        resume = ["--resume", os.path.abspath(run_dir)]
+        return [sys.executable, script, *resume, "--no-progress-bar"] + (["--num-threads", str(threads)] if threads else [])
+    return [sys.executable, script, *point.argv(threads)]
+
+
+# ---------------------------------------------------------------------------------------------
+# What a finished run leaves behind
+# ---------------------------------------------------------------------------------------------
+def export_scalars(run_dir: str) -> int:
+    """Every scalar of the run's event files as `scalars.csv` (tag, step, value), via tbparse."""
+    from tbparse import SummaryReader
+
+    frame = SummaryReader(run_dir, pivot=False).scalars
+    frame = frame[["tag", "step", "value"]].sort_values(["tag", "step"], kind="stable")
+    frame.to_csv(os.path.join(run_dir, SCALARS_NAME), index=False, float_format="%.6g")
+    return len(frame)
+
+
+def git_commit() -> str:
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True).stdout.strip()
+        return commit + ("+uncommitted-changes" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    import torch
+
+    gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "no GPU"
+    return f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}, Python {platform.python_version()}"
+
+
+def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finished: bool) -> None:
+    path = os.path.join(run_dir, RUN_INFO_NAME)
+    info = {}
+    if os.path.exists(path):
+        with open(path) as f:
+            info = json.load(f)
+    info.update({**asdict(point), "name": point.name, "script": point.script,
+                 "command": " ".join(shlex.quote(os.path.relpath(c, ROOT) if os.path.isabs(c) and c.startswith(ROOT)
+                                                 else c) for c in cmd[1:]),
+                 "commit": info.get("commit", git_commit()), "machine": machine(),
+                 "wall_s": round(info.get("wall_s", 0.0) + wall_s, 1), "finished": finished,
+                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) if finished else None})
+    if "first_command" not in info:
+        info["first_command"] = info["command"]
+    os.makedirs(run_dir, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump(info, f, indent=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# One job: run or resume a point; on pre-emption, let the run checkpoint and requeue
+# ---------------------------------------------------------------------------------------------
+try:
+    from submitit.helpers import Checkpointable, DelayedSubmission
+except ImportError:  # --dry-run needs no submitit
+    Checkpointable, DelayedSubmission = object, None
+
+
+class RunJob(Checkpointable):
+    def __init__(self, point: Point, out: str, threads: int):
+        self.point, self.out, self.threads = point, os.path.abspath(out), threads
+        self.process: Optional[subprocess.Popen] = None
+
+    def __call__(self) -> str:
+        run_dir = run_dir_of(self.out, self.point)
+        if is_finished(run_dir):
+            return f"{self.point.name}: finished before, skipped"
+        cmd = command(self.point, self.out, self.threads)
+        started = time.time()
+        self.process = subprocess.Popen(cmd, cwd=self.out)
+        returncode = self.process.wait()
+        write_run_info(run_dir, self.point, cmd, time.time() - started, finished=returncode == 0)
+        if returncode != 0:
+            raise RuntimeError(f"{self.point.name}: {' '.join(cmd[1:3])} exited with {returncode}")
+        export_scalars(run_dir)
+        write_run_info(run_dir, self.point, cmd, 0.0, finished=True)  # scalars.csv now exists
+        return f"{self.point.name}: done"
+
+    def checkpoint(self, *args, **kwargs):
+        """submitit calls this before a pre-emption or time limit: the script checkpoints on
+        SIGTERM at the end of its current step; the requeued job resumes it."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=300)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        return DelayedSubmission(RunJob(self.point, self.out, self.threads))
+
+    def __getstate__(self):  # a running process does not travel with a requeued job
+        return {"point": self.point, "out": self.out, "threads": self.threads, "process": None}
+
+
+def make_executor(args):
+    import submitit
+
+    folder = os.path.join(args.out, "submitit", "%j")
+    if args.executor == "local":
+        executor = submitit.LocalExecutor(folder=folder)
+        executor.update_parameters(timeout_min=args.time_min, gpus_per_node=args.gpus)
+        return executor
+    executor = submitit.AutoExecutor(folder=folder, cluster="slurm")
+    params = dict(timeout_min=args.time_min, cpus_per_task=args.cpus, gpus_per_node=args.gpus, mem_gb=args.mem_gb,
+                  slurm_array_parallelism=args.parallel, name="scaleac-sweep")
+    if args.partition:
+        params["slurm_partition"] = args.partition
+    executor.update_parameters(**params)
+    return executor
+
+
+def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
+    """submitit's local executor starts every submitted job at once: submit at most `parallel`."""
+    pending, running, failed = list(jobs), [], []
+    while pending or running:
+        while pending and len(running) < parallel:
+            job = pending.pop(0)
+            running.append((job, executor.submit(job)))
+            print(f"started {job.point.name}", flush=True)
+        time.sleep(poll_s)
+        for job, handle in list(running):
+            if handle.done():
+                running.remove((job, handle))
+                try:
+                    print(handle.result(), flush=True)
+                except Exception as error:  # the job's own error, with its log folder
+                    failed.append(job.point.name)
+                    print(f"FAILED {job.point.name}: {str(error).strip().splitlines()[-1]} "
+                          f"(log: {handle.paths.stderr})", flush=True)
+    return failed
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grid", help="a JSON file {methods, env_ids, replay_ratios, seeds, flags, variants}; "
+                                       "the flags below override its entries")
+    parser.add_argument("--methods", nargs="+", help=f"any of: {', '.join(METHODS)}")
+    parser.add_argument("--env-ids", nargs="+")
+    parser.add_argument("--replay-ratios", nargs="+", type=float)
+    parser.add_argument("--seeds", nargs="+", type=int)
+    parser.add_argument("--flags", help="flags every run gets, as one string, e.g. '--total-timesteps 20000'")
+    parser.add_argument("--variant", action="append", default=[], metavar="LABEL=FLAGS",
+                        help="an extra axis: runs with these flags, named by LABEL (repeatable)")
+    parser.add_argument("--out", default="sweep", help="the folder that holds runs/ and submitit/ logs")
+    parser.add_argument("--executor", choices=["local", "slurm"], default="local")
+    parser.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 1)),
+                        help="runs at once (local) / the job array's parallelism (Slurm)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="--num-threads of each run (default: 1 locally, --cpus on Slurm; 0 = torch's default)")
+    parser.add_argument("--partition", help="Slurm partition")
+    parser.add_argument("--time-min", type=int, default=24 * 60, help="time limit of one job, minutes")
+    parser.add_argument("--cpus", type=int, default=1, help="CPUs per job (Slurm)")
+    parser.add_argument("--gpus", type=int, default=0, help="GPUs per job")
+    parser.add_argument("--mem-gb", type=int, default=16, help="memory per job, GB (Slurm)")
+    parser.add_argument("--dry-run", action="store_true", help="print every command, run nothing")
+    args = parser.parse_args(argv)
+    grid = {}
+    if args.grid:
+        with open(args.grid) as f:
+            grid = json.load(f)
+    for key in ("methods", "env_ids", "replay_ratios", "seeds", "flags"):
+        if getattr(args, key) is not None:
+            grid[key] = getattr(args, key)
+    if args.variant:
+        grid["variants"] = dict(v.split("=", 1) for v in args.variant)
+    if not grid.get("methods"):
+        parser.error(f"--methods (or a --grid file): give at least one of {', '.join(METHODS)}")
+    if args.parallel < 1:
+        parser.error("--parallel must be an integer >= 1")
+    if args.threads is None:
+        args.threads = 1 if args.executor == "local" else args.cpus
+    return args, grid
+
+
+def main(argv=None) -> int:
+    args, grid = parse_args(argv)
+    try:
+        points = expand_grid(grid)
+    except ValueError as error:
+        sys.exit(f"error: {error}")
+    names = [p.name for p in points]
+    if len(set(names)) != len(names):
+        sys.exit("error: two grid points share a run name: give the variants distinct labels")
+    if args.dry_run:
+        for point in points:
+            state = "finished, skipped" if is_finished(run_dir_of(args.out, point)) else "to run"
+            print(f"# {point.name} ({state})")
+            print(f"(cd {shlex.quote(args.out)} && {shlex.join(command(point, args.out, args.threads))})")
+        return 0
+    os.makedirs(args.out, exist_ok=True)
+    todo = [p for p in points if not is_finished(run_dir_of(args.out, p))]
+    print(f"{len(points)} runs in the grid, {len(points) - len(todo)} finished before, {len(todo)} to run", flush=True)
+    jobs = [RunJob(p, args.out, args.threads) for p in todo]
+    if not jobs:
+        return 0
+    try:
+        executor = make_executor(args)
+    except RuntimeError as error:  # submitit finds no srun
+        sys.exit(f"error: --executor {args.executor}: no Slurm here (submitit: {error})")
+    if args.executor == "local":
+        failed = run_local(jobs, executor, args.parallel)
+        if failed:
+            print(f"{len(failed)} runs failed: {', '.join(failed)}; run the same command again to retry them")
+        return 1 if failed else 0
+    handles = executor.submit_array(jobs)
+    print(f"submitted a job array of {len(handles)}: {handles[0].job_id.split('_')[0]} (logs: {args.out}/submitit)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""benchmark/sweep.py (grids on submitit) and benchmark/plot.py (the paper's figures from the logs)."""
+import json
+import os
+import shlex
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import ROOT
+
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+import plot  # noqa: E402
+import sweep  # noqa: E402
+
+TINY = ("--total-timesteps 60 --learning-starts 50 --hidden-dim 16 --batch-size 16 --eval-interval 30 "
+        "--eval-episodes 1 --dormant-interval 30 --max-episode-steps 20 --log-interval 10")
+
+
+def run_sweep(*argv):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "sweep.py"), *argv], capture_output=True,
+                          text=True, timeout=600)
+
+
+# ------------------------------------------------------------------------------------------
+# sweep.py
+# ------------------------------------------------------------------------------------------
+def test_dry_run_prints_every_command_of_the_grid(tmp_path):
+    result = run_sweep("--methods", "scaleac", "redq", "sac-critic-rr", "--env-ids", "Hopper-v5", "dog-run",
+                       "--replay-ratios", "8", "32", "--seeds", "1", "2", "--variant", "a=--shrink-perturb-alpha 0.6",
+                       "--variant", "b=--shrink-perturb-alpha 0.8", "--flags", "--total-timesteps 1000",
+                       "--out", str(tmp_path), "--dry-run")
+    assert result.returncode == 0, result.stderr
+    commands = [line for line in result.stdout.splitlines() if not line.startswith("#")]
+    assert len(commands) == 3 * 2 * 2 * 2 * 2
+    names = set()
+    for line in commands:
+        argv = shlex.split(line.split("&& ", 1)[1].rstrip(")"))
+        name = argv[argv.index("--run-name") + 1]
+        names.add(name)
+        method, env_id, ratio, seed, variant = name.split("__")
+        assert argv[argv.index("--env-id") + 1] == env_id and f"rr{argv[argv.index('--replay-ratio') + 1]}" == ratio
+        assert argv[argv.index("--num-threads") + 1] == "1"  # one torch thread per run on this machine
+        assert argv[argv.index("--total-timesteps") + 1] == "1000"
+        assert argv[argv.index("--shrink-perturb-alpha") + 1] == {"a": "0.6", "b": "0.8"}[variant]
+        script = os.path.basename(argv[1])
+        assert script == sweep.METHODS[method][0]
+        for flag in sweep.METHODS[method][1]:
+            assert flag in argv  # each baseline exactly as the presets give it
+    assert len(names) == len(commands)
+
+
+def test_bad_grid_is_refused_in_one_line(tmp_path):
+    result = run_sweep("--methods", "scaleac", "nope", "--env-ids", "Hopper-v5", "--replay-ratios", "8",
+                       "--seeds", "1", "--dry-run", "--out", str(tmp_path))
+    assert result.returncode != 0
+    assert result.stderr.strip().splitlines()[-1].startswith("error: --methods: unknown nope")
+    grid = tmp_path / "grid.json"
+    grid.write_text(json.dumps({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1, 2],
+                                "seeds": [1]}))
+    result = run_sweep("--grid", str(grid), "--dry-run", "--out", str(tmp_path))
+    assert result.returncode == 0 and result.stdout.count("--run-name") == 2
+
+
+@pytest.mark.slow
+def test_local_sweep_runs_exports_and_skips_what_finished(tmp_path):
+    argv = ["--methods", "sac", "scaleac-no-sp", "--env-ids", "Hopper-v5", "--replay-ratios", "2", "--seeds", "3",
+            "--flags", TINY, "--out", str(tmp_path), "--parallel", "2"]
+    result = run_sweep(*argv)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 to run" in result.stdout
+    for name in ["sac__Hopper-v5__rr2__s3", "scaleac-no-sp__Hopper-v5__rr2__s3"]:
+        run_dir = tmp_path / "runs" / name
+        info = json.loads((run_dir / "run.json").read_text())
+        assert info["finished"] and info["seed"] == 3 and info["replay_ratio"] == 2.0
+        assert len(info["commit"]) >= 40 and "cores" in info["machine"]
+        rows = (run_dir / "scalars.csv").read_text().splitlines()
+        assert rows[0] == "tag,step,value"
+        tags = {row.split(",")[0] for row in rows[1:]}
+        assert {"eval/episodic_return", "dormant/critic", "charts/gradient_updates"} <= tags
+        updates = [row for row in rows if row.startswith("charts/gradient_updates,60,")]
+        assert updates == ["charts/gradient_updates,60,20"]  # 10 learning steps at replay ratio 2
+    again = run_sweep(*argv)
+    assert again.returncode == 0 and "2 finished before, 0 to run" in again.stdout
+
+
+@pytest.mark.slow
+def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
+    point = sweep.Point("sac", "Hopper-v5", 1, 5, flags=shlex.split(
+        "--total-timesteps 6000 --learning-starts 400 --hidden-dim 16 --batch-size 16 --eval-interval 0 "
+        "--dormant-interval 0 --max-episode-steps 50"))
+    job = sweep.RunJob(point, str(tmp_path), threads=1)
+    errors = []
+    thread = threading.Thread(target=lambda: errors.append(_capture(job)))
+    thread.start()
+    run_dir = tmp_path / "runs" / point.name
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(run_dir.glob("events*")):
+        time.sleep(0.05)
+    time.sleep(3.0)  # into the learning steps
+    requeued = job.checkpoint()  # what submitit calls on SIGUSR2 (pre-emption, time limit)
+    thread.join(timeout=120)
+    assert errors and "exited with" in str(errors[0])  # the script stopped on SIGTERM ...
+    step = torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"]
+    assert 0 < step < 6000  # ... and checkpointed mid-run
+    assert not json.loads((run_dir / "run.json").read_text())["finished"]
+    assert "--resume" in sweep.command(point, str(tmp_path), 1)
+    print(requeued.function())  # the requeued job resumes the run to its end
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["finished"] and "--resume" in info["command"] and "--resume" not in info["first_command"]
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == 6000
+    assert sweep.RunJob(point, str(tmp_path), 1)().endswith("skipped")
+
+
+def _capture(job):
+    try:
+        return job()
+    except Exception as error:  # noqa: BLE001 - the test inspects it
+        return error
+
+
+def test_slurm_executor_gets_the_job_array_parameters(tmp_path, monkeypatch):
+    fake_bin = tmp_path / "bin"  # submitit looks for srun before it builds a Slurm executor
+    fake_bin.mkdir()
+    (fake_bin / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (fake_bin / "srun").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
+    args, _ = sweep.parse_args(["--methods", "scaleac", "--env-ids", "Hopper-v5", "--replay-ratios", "64",
+                                "--seeds", "1", "--executor", "slurm", "--partition", "gpu", "--gpus", "1",
+                                "--cpus", "4", "--mem-gb", "32", "--time-min", "600", "--parallel", "20",
+                                "--out", str(tmp_path)])
+    assert args.threads == 4  # one torch thread per allotted CPU
+    executor = sweep.make_executor(args)
+    params = executor._executor.parameters
+    assert params["partition"] == "gpu" and params["time"] == 600 and params["cpus_per_task"] == 4
+    assert params["gpus_per_node"] == 1 and params["mem"] == "32GB" and params["array_parallelism"] == 20
+
+
+def test_slurm_without_slurm_is_one_line(tmp_path):
+    result = run_sweep("--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1",
+                       "--executor", "slurm", "--out", str(tmp_path))
+    if result.returncode == 0:
+        pytest.skip("this machine has Slurm")
+    assert result.stderr.strip().splitlines() == [
+        "error: --executor slurm: no Slurm here (submitit: Could not detect \"srun\", are you indeed on a slurm cluster?)"]
+
+
+# ------------------------------------------------------------------------------------------
+# plot.py
+# ------------------------------------------------------------------------------------------
+def fake_run(root, method, env_id, seed, values, ratio=8, variant="", tag="eval/episodic_return"):
+    name = f"{method}__{env_id}__rr{ratio}__s{seed}" + (f"__{variant}" if variant else "")
+    run_dir = root / "runs" / name
+    run_dir.mkdir(parents=True)
+    rows = ["tag,step,value"] + [f"{tag},{5000 * (i + 1)},{v}" for i, v in enumerate(values)]
+    (run_dir / "scalars.csv").write_text("\n".join(rows) + "\n")
+    (run_dir / "run.json").write_text(json.dumps({"method": method, "env_id": env_id, "replay_ratio": float(ratio),
+                                                  "seed": seed, "variant": variant, "script": "scaleac_state.py",
+                                                  "command": "--x", "commit": "abc", "machine": "test", "finished": True}))
+
+
+def test_curves_mean_ci_table_and_files(tmp_path, capsys):
+    finals = {"scaleac": [100.0, 200.0, 300.0], "redq": [50.0, 60.0, 70.0]}
+    for method, last in finals.items():
+        for seed, value in enumerate(last, start=1):
+            fake_run(tmp_path, method, "Hopper-v5", seed, [value / 2, value])
+    out = tmp_path / "fig" / "curves"
+    assert plot.main([str(tmp_path), "--kind", "curves", "--out", str(out), "--table-steps", "10000"]) == 0
+    for ext in ("png", "pdf", "json"):
+        assert (tmp_path / "fig" / f"curves.{ext}").stat().st_size > 0
+    text = capsys.readouterr().out.splitlines()
+    header = next(line for line in text if line.startswith("| task | step |")).split("|")
+    row = next(line for line in text if line.startswith("| Hopper-v5 | 10000 |")).split("|")
+    cells = {header[i].strip(): row[i].strip() for i in range(3, len(header) - 1)}
+    scaleac_cell, redq_cell = cells["scaleac"], cells["redq"]
+    assert scaleac_cell.startswith("200 [") and scaleac_cell.endswith("(n=3)")
+    low, high = (float(x) for x in scaleac_cell.split("[")[1].split("]")[0].split(","))
+    assert 100 <= low < 200 < high <= 300  # the bootstrap interval of the mean of three seeds
+    assert redq_cell.startswith("60 [")
+    meta = json.loads((tmp_path / "fig" / "curves.json").read_text())
+    assert meta["seeds"] == [1, 2, 3] and meta["commits"] == ["abc"] and "plot_command" in meta
+
+
+def test_mean_and_ci_by_bootstrap():
+    values = np.array([[1.0, 10.0], [2.0, 10.0], [3.0, 10.0], [4.0, 10.0]])
+    mean, low, high = plot.mean_and_ci(values)
+    np.testing.assert_allclose(mean, [2.5, 10.0])
+    assert 1.0 <= low[0] < 2.5 < high[0] <= 4.0 and low[1] == high[1] == 10.0
+    single = plot.mean_and_ci(values[:1])
+    assert single[1][0] == single[2][0] == 1.0  # one seed: no interval to draw
+
+
+def test_final_vs_rr_ablation_sensitivity_and_iqm(tmp_path, capsys):
+    for ratio, base in [(8, 100.0), (32, 300.0)]:
+        for seed in (1, 2):
+            fake_run(tmp_path, "scaleac", "Hopper-v5", seed, [base + seed], ratio=ratio)
+    assert plot.main([str(tmp_path), "--kind", "final-vs-rr", "--out", str(tmp_path / "f5")]) == 0
+    text = capsys.readouterr().out
+    assert "scaleac RR 8" in text and "101.5" in text and "301.5" in text
+    assert plot.main([str(tmp_path), "--kind", "ablation", "--out", str(tmp_path / "f6")]) == 0
+    assert (tmp_path / "f6.png").exists()
+    other = tmp_path / "sens"
+    for variant, value in [("alpha0.6", 5.0), ("alpha0.8", 9.0)]:
+        for seed in (1, 2, 3):
+            fake_run(other, "scaleac", "dog-run", seed, [value], variant=variant)
+            fake_run(other, "scaleac", "dog-stand", seed, [2 * value], variant=variant)
+    assert plot.main([str(other), "--kind", "sensitivity", "--out", str(tmp_path / "sens_fig")]) == 0
+    assert "scaleac alpha0.8" in capsys.readouterr().out
+    assert plot.main([str(other), "--kind", "curves", "--aggregate", "iqm", "--out", str(tmp_path / "iqm")]) == 0
+    point, low, high = plot.iqm_and_ci(np.array([[0.5, 0.5], [0.5, 0.5], [1.0, 1.0]]))
+    assert low <= point <= high and 0.5 <= point <= 1.0
+
+
+@pytest.mark.slow
+def test_event_files_and_exported_scalars_agree(tmp_path):
+    """plot.py reads a run from its event files (tbparse) when it has no scalars.csv."""
+    result = run_sweep("--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1",
+                       "--flags", TINY, "--out", str(tmp_path), "--parallel", "1")
+    assert result.returncode == 0, result.stdout + result.stderr
+    run_dir = tmp_path / "runs" / "sac__Hopper-v5__rr1__s1"
+    from_csv = plot.read_scalars(str(run_dir))
+    (run_dir / "scalars.csv").rename(tmp_path / "moved.csv")
+    from_events = plot.read_scalars(str(run_dir))
+    assert from_csv.keys() == from_events.keys()
+    for tag in from_csv:
+        np.testing.assert_array_equal(from_csv[tag][0], from_events[tag][0])
+        np.testing.assert_allclose(from_csv[tag][1], from_events[tag][1], rtol=1e-5)

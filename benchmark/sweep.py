@@ -4,7 +4,7 @@ local executor, a bounded number of runs at a time).
     # every command of a grid, nothing run
     python benchmark/sweep.py --methods scaleac redq --env-ids Hopper-v5 --replay-ratios 8 32 --seeds 1 2 3 --dry-run
     # on this machine, two runs at a time, one torch thread each
-    python benchmark/sweep.py --grid benchmark/grids/fig1_cpu.json --out benchmark/results/fig1_cpu --parallel 2
+    python benchmark/sweep.py --grid benchmark/sweeps/fig1_cpu.json --out benchmark/results/fig1_cpu --parallel 2
     # on Slurm, one job array
     python benchmark/sweep.py --grid my_grid.json --out /scratch/me/sweep --executor slurm --partition gpu --gpus 1
 
@@ -160,7 +160,7 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finished: bool) -> None:
+def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finished: bool, commit: str) -> None:
     path = os.path.join(run_dir, RUN_INFO_NAME)
     info = {}
     if os.path.exists(path):
@@ -169,7 +169,7 @@ def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finishe
     info.update({**asdict(point), "name": point.name, "script": point.script,
                  "command": " ".join(shlex.quote(os.path.relpath(c, ROOT) if os.path.isabs(c) and c.startswith(ROOT)
                                                  else c) for c in cmd[1:]),
-                 "commit": info.get("commit", git_commit()), "machine": machine(),
+                 "commit": info.get("commit", commit), "machine": machine(),
                  "wall_s": round(info.get("wall_s", 0.0) + wall_s, 1), "finished": finished,
                  "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) if finished else None})
     if "first_command" not in info:
@@ -197,15 +197,17 @@ class RunJob(Checkpointable):
         run_dir = run_dir_of(self.out, self.point)
         if is_finished(run_dir):
             return f"{self.point.name}: finished before, skipped"
+        os.makedirs(self.out, exist_ok=True)
         cmd = command(self.point, self.out, self.threads)
+        commit = git_commit()  # the code the run starts with (a resumed run keeps its first commit)
         started = time.time()
         self.process = subprocess.Popen(cmd, cwd=self.out)
         returncode = self.process.wait()
-        write_run_info(run_dir, self.point, cmd, time.time() - started, finished=returncode == 0)
+        write_run_info(run_dir, self.point, cmd, time.time() - started, returncode == 0, commit)
         if returncode != 0:
             raise RuntimeError(f"{self.point.name}: {' '.join(cmd[1:3])} exited with {returncode}")
         export_scalars(run_dir)
-        write_run_info(run_dir, self.point, cmd, 0.0, finished=True)  # scalars.csv now exists
+        write_run_info(run_dir, self.point, cmd, 0.0, True, commit)  # scalars.csv now exists
         return f"{self.point.name}: done"
 
     def checkpoint(self, *args, **kwargs):

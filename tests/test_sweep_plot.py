@@ -112,32 +112,56 @@ def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
     print(requeued.function())  # the requeued job resumes the run to its end
     info = json.loads((run_dir / "run.json").read_text())
     assert info["finished"] and "--resume" in info["command"] and "--resume" not in info["first_command"]
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == 6000
+    final = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert final["run"]["global_step"] == 6000
     assert sweep.RunJob(point, str(tmp_path), 1)().endswith("skipped")
+    # the same point never stopped: the same end (steps, updates, what was logged when). The
+    # parameters differ: a SIGTERM lands mid-episode, and the resumed run starts a new episode there
+    # (docs/checkpoints.md); only a resume from a periodic checkpoint is bit-identical.
+    sweep.RunJob(point, str(tmp_path / "unstopped"), 1)()
+    other_dir = tmp_path / "unstopped" / "runs" / point.name
+    unstopped = torch.load(other_dir / "checkpoint.pt", weights_only=True)
+    assert final["run"]["num_updates"] == unstopped["run"]["num_updates"] == 5600
+    mine, theirs = plot.read_scalars(str(run_dir)), plot.read_scalars(str(other_dir))
+    assert mine.keys() == theirs.keys()
+    for tag in ["losses/qf_loss", "charts/gradient_updates"]:
+        np.testing.assert_array_equal(mine[tag][0], theirs[tag][0])
+    np.testing.assert_array_equal(mine["charts/gradient_updates"][1], theirs["charts/gradient_updates"][1])
 
 
-def _capture(job):
+def _capture(job):  # the thread's outcome: its return value or its exception
     try:
         return job()
     except Exception as error:  # noqa: BLE001 - the test inspects it
         return error
 
 
-def test_slurm_executor_gets_the_job_array_parameters(tmp_path, monkeypatch):
+def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypatch):
+    """Without a cluster: a stand-in sbatch keeps the submission file submitit writes."""
     fake_bin = tmp_path / "bin"  # submitit looks for srun before it builds a Slurm executor
     fake_bin.mkdir()
     (fake_bin / "srun").write_text("#!/bin/sh\nexit 0\n")
-    (fake_bin / "srun").chmod(0o755)
+    (fake_bin / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted.sh\necho "Submitted batch job 4242"\n')
+    for tool in ("srun", "sbatch"):
+        (fake_bin / tool).chmod(0o755)
     monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
-    args, _ = sweep.parse_args(["--methods", "scaleac", "--env-ids", "Hopper-v5", "--replay-ratios", "64",
-                                "--seeds", "1", "--executor", "slurm", "--partition", "gpu", "--gpus", "1",
-                                "--cpus", "4", "--mem-gb", "32", "--time-min", "600", "--parallel", "20",
-                                "--out", str(tmp_path)])
+    argv = ["--methods", "scaleac", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "64", "--seeds", "1", "2",
+            "--executor", "slurm", "--partition", "gpu", "--gpus", "1", "--cpus", "4", "--mem-gb", "32",
+            "--time-min", "600", "--parallel", "3", "--out", str(tmp_path / "out")]
+    args, _ = sweep.parse_args(argv)
     assert args.threads == 4  # one torch thread per allotted CPU
-    executor = sweep.make_executor(args)
-    params = executor._executor.parameters
-    assert params["partition"] == "gpu" and params["time"] == 600 and params["cpus_per_task"] == 4
-    assert params["gpus_per_node"] == 1 and params["mem"] == "32GB" and params["array_parallelism"] == 20
+    assert sweep.main(argv) == 0
+    text = (tmp_path / "submitted.sh").read_text()
+    for line in ["#SBATCH --array=0-3%3", "#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1",
+                 "#SBATCH --mem=32GB", "#SBATCH --time=600", "#SBATCH --partition=gpu"]:
+        assert line in text, line
+    assert "submitit.core._submit" in text  # each array task unpickles and runs one RunJob
+    pickles = list((tmp_path / "out" / "submitit").rglob("*submitted.pkl"))
+    assert len(pickles) == 4  # methods x seeds
+    jobs = [__import__("pickle").load(open(p, "rb")) for p in pickles]
+    names = sorted(job.function.point.name for job in jobs)
+    assert names == sorted(f"{m}__Hopper-v5__rr64__s{s}" for m in ("redq", "scaleac") for s in (1, 2))
+    assert all("--num-threads" in sweep.command(job.function.point, args.out, 4) for job in jobs)
 
 
 def test_slurm_without_slurm_is_one_line(tmp_path):
@@ -216,7 +240,7 @@ def test_final_vs_rr_ablation_sensitivity_and_iqm(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_event_files_and_exported_scalars_agree(tmp_path):
+def test_event_files_and_exported_scalars_agree(tmp_path, capsys):
     """plot.py reads a run from its event files (tbparse) when it has no scalars.csv."""
     result = run_sweep("--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1",
                        "--flags", TINY, "--out", str(tmp_path), "--parallel", "1")
@@ -229,3 +253,15 @@ def test_event_files_and_exported_scalars_agree(tmp_path):
     for tag in from_csv:
         np.testing.assert_array_equal(from_csv[tag][0], from_events[tag][0])
         np.testing.assert_allclose(from_csv[tag][1], from_events[tag][1], rtol=1e-5)
+    # the table prints what was logged (one seed: the mean is the value, the interval collapses)
+    capsys.readouterr()
+    assert plot.main([str(tmp_path), "--metric", "eval/episodic_return", "dormant/critic", "--out",
+                      str(tmp_path / "fig"), "--table-steps", "30", "60"]) == 0
+    text = capsys.readouterr().out
+    for tag in ["eval/episodic_return", "dormant/critic"]:
+        steps, values = from_events[tag]
+        for step in (30, 60):
+            value = values[list(steps).index(step)]
+            cell = f"{value:.4g} [{value:.4g}, {value:.4g}] (n=1)"
+            section = text.split(f"**{tag}**")[1].split("**")[0]
+            assert f"| Hopper-v5 | {step} | {cell} |" in section, (tag, step, section)

@@ -671,6 +671,24 @@ def test_state_loop_terminations_and_truncations():
     assert torch.all(target[truncated] != data["rewards"][truncated])  # a time-limit end bootstraps from s'
 
 
+@pytest.mark.parametrize("module", [sac_rr, sa])
+def test_state_dmc_wrapper_terminal_versus_time_limit(module):
+    import dm_env
+
+    env = module.DMCEnv("cartpole", "swingup", seed=0)
+    obs = env._env.reset().observation
+    assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.LAST, 2.0, 0.0, obs))[1:] == (2.0, True, False)
+    assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.LAST, 2.0, 1.0, obs))[1:] == (2.0, False, True)
+    assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.MID, 2.0, 1.0, obs))[1:] == (2.0, False, False)
+    # the real time limit (discount 1) ends as a truncation, which the state loop stores as not terminated
+    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=60, learning_starts=60,
+                                  max_episode_steps=20))
+    rb = out["buffer"]
+    assert rb.terminations[: rb.size].sum() == 0
+    for end in (19, 39):  # s' of a time-limit end is the final state, not the next episode's first
+        assert not torch.equal(rb.next_obs[end], rb.obs[end + 1])
+
+
 class FakeDMC:
     """A dm_env-like task whose step k (1-based) returns reward k and ends as told."""
 

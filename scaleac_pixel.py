@@ -1137,11 +1137,14 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     resolved = task_defaults(args)
-    if run_dir:
-        run_name = os.path.basename(run_dir)
-    else:
-        run_name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = run_dir or os.path.join("runs", run_name)
+    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
+        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        for k in range(2, 1000):
+            if not os.path.exists(run_dir):
+                break
+            run_dir = f"{base}_{k}"
+    run_dir = run_dir or os.path.join("runs", args.run_name)
+    run_name = os.path.basename(run_dir)
     checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
     if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
         raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "

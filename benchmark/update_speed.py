@@ -403,7 +403,7 @@ def checkpoint_fixed_bytes():
     rb = sac_rr.ReplayBuffer(1000, 11, 3, "cpu")
     fill(rb.add, 11, 3, n=1000)
     sac.update(rb.sample(256))
-    rows["sac_rr Hopper"] = (serialized_bytes(sac.state_dict()), (2 * 11 + 3 + 2) * 4)
+    rows["sac_rr Hopper"] = (serialized_bytes(sac_rr.agent_state(sac)), (2 * 11 + 3 + 2) * 4)
     return rows
 
 

@@ -296,17 +296,19 @@ class StepHook(gym.Wrapper):
 
 
 def record_around_events(monkeypatch, module, train_seed):
-    """Snapshots of every parameter after each env step's updates (`guard_finite` runs there) and
+    """Snapshots of every parameter after each env step's updates (the non-finite guard runs there) and
     before the next env step (the training env's step): whatever changes in between is the
     step's event (S&P or reset), and nothing else."""
     after_updates, before_next_step, holder = {}, {}, {}
-    original_guard = module.guard_finite
+    name = "check_finite" if hasattr(module, "check_finite") else "guard_finite"
+    original_guard = getattr(module, name)
 
-    def guard(agent, global_step, *a, **k):
+    def guard(*a, **k):
+        agent, global_step = (a[1], a[2]) if name == "check_finite" else (a[0], a[1])
         holder["agent"], holder["step"] = agent, global_step
         if not k.get("check_params"):
             after_updates[global_step] = params_of(agent)
-        return original_guard(agent, global_step, *a, **k)
+        return original_guard(*a, **k)
 
     def hook():
         if "agent" in holder:
@@ -319,7 +321,7 @@ def record_around_events(monkeypatch, module, train_seed):
         seed = a[1] if len(a) > 1 else k["seed"]
         return StepHook(env, hook) if seed == train_seed else env
 
-    monkeypatch.setattr(module, "guard_finite", guard)
+    monkeypatch.setattr(module, name, guard)
     monkeypatch.setattr(module, "make_env", make_env)
     return after_updates, before_next_step
 

@@ -187,6 +187,7 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
                     ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
             ax.set_title(env if row == 0 else "")
             ax.set_xlabel("env steps")
+            ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
             ax.set_ylabel(metric)
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)

@@ -1,9 +1,13 @@
 # ScaleAC for state vectors (Algorithm 1 of the paper): REDQ + Shrink & Perturb + random amplitude scaling.
-# Docs: docs/scaleac_state.md (Algorithm 1 line by line). Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio".
+# Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 1 (`# Line k` marks its lines),
+# REDQ's target and losses (Eq. 9-11), Shrink & Perturb (Eq. 6-7), random amplitude scaling (Eq. 8),
+# dormant neurons (Definition 1, Eq. 5). Docs: docs/scaleac_state.md (Algorithm 1 line by line).
 #   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64
 #   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --policy-update-interval 20 --no-shrink-perturb --no-amplitude-scaling
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
+# The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
+# checks, checkpoints, speed plumbing) is in the appendix at the end of the file.
 import ctypes
 import math
 import os
@@ -11,6 +15,7 @@ import random
 import signal
 import sys
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from typing import Literal, Optional
 
@@ -24,102 +29,32 @@ import tyro
 SCRIPT = "scaleac_state"  # checkpoints name the script that wrote them
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log sigma
 TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
-# REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
-NONFINITE_QUANTITIES = ("losses/qf_loss", "losses/q_values", "losses/actor_loss", "losses/alpha_loss")
 MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
-MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 
 
 @dataclass
 class Args:
-    exp_name: str = "scaleac_state"
-    """the name of this experiment (part of the run name)"""
-    run_name: Optional[str] = None
-    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
-    seed: int = 1
-    """seed of the experiment (Python, NumPy, torch and the environments)"""
-    torch_deterministic: bool = True
-    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
-    cuda: bool = True
-    """use CUDA when it is available"""
-    num_threads: int = 0
-    """torch CPU threads (0 = torch's default)"""
-    track: bool = False
-    """log to Weights & Biases (needs the `track` extra)"""
-    wandb_project_name: str = "scaleac-clean"
-    """the Weights & Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights & Biases entity (team)"""
-    capture_video: bool = False
-    """record the first episode of each evaluation to `videos/{run_name}` (headless, MUJOCO_GL=egl)"""
-    progress_bar: bool = True
-    """show a progress bar (only when stdout is a terminal)"""
-    log_interval: int = 100
-    """env steps between two logs of losses and SPS"""
-    compile: bool = False
-    """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
-    cudagraphs: bool = False
-    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
-    checkpoint_interval: int = 10_000
-    """env steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
-    resume: Optional[str] = None
-    """continue the run of this checkpoint (a checkpoint file or its run directory)"""
-    save_model: bool = False
-    """at the end, also save the actor and critics alone to `runs/{run_name}/{exp_name}.model`"""
+    """ScaleAC (Algorithm 1) on REDQ, its ablations and REDQ itself (docs/scaleac_state.md)."""
 
-    # Environment
+    # Algorithm 1
     env_id: str = "Hopper-v5"
     """a Gymnasium MuJoCo id (Hopper-v5, Humanoid-v5, ...) or a DeepMind Control task as domain-task (dog-run)"""
     total_timesteps: int = 1_000_000
     """total environment steps"""
-    max_episode_steps: Optional[int] = None
-    """override the environment's time limit (None = its own: 1000 steps for MuJoCo and DMC)"""
-
-    # REDQ base (Section 2.2, Appendix C; REDQ's official code)
-    num_critics: int = 10
-    """N: critics in the ensemble"""
-    num_min_critics: int = 2
-    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. 9)"""
-    buffer_size: int = 1_000_000
-    """replay buffer capacity (transitions)"""
-    gamma: float = 0.99
-    """discount factor"""
-    rho: float = 0.995
-    """Polyak factor of the target critics (Line 12): target <- rho * target + (1 - rho) * online"""
-    batch_size: int = 256
-    """minibatch size |B| of each gradient update"""
-    learning_starts: Optional[int] = None
-    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
-    policy_lr: float = 3e-4
-    """Adam learning rate of the actor"""
-    q_lr: float = 3e-4
-    """Adam learning rate of the critics"""
-    alpha_lr: float = 3e-4
-    """Adam learning rate of the temperature beta"""
-    hidden_dim: int = 256
-    """width of the two hidden layers of actor and critics"""
-    autotune: bool = True
-    """automatic entropy tuning of the temperature beta"""
-    init_temperature: float = 1.0
-    """initial temperature beta (kept fixed with --no-autotune)"""
-    target_entropy: Optional[float] = None
-    """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
-
-    # Replay ratio and policy delay
     replay_ratio: int = 64
     """N_RR: critic updates per environment step (Line 5)"""
     policy_update_interval: Optional[int] = None
     """T_theta: actor update on every T_theta-th critic update and the last of each env step (Line 14); None = 20 on MuJoCo, 1 on DMC"""
-
-    # Random amplitude scaling, Eq. (8)
+    num_critics: int = 10
+    """N: critics in the ensemble"""
+    num_min_critics: int = 2
+    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. 9)"""
     amplitude_scaling: bool = True
     """random amplitude scaling of s and s' in every sampled minibatch (Line 7)"""
     ras_low: float = 0.8
     """z_a: lower bound of the amplitude z ~ U(z_a, z_b)"""
     ras_high: float = 1.2
     """z_b: upper bound of the amplitude z ~ U(z_a, z_b)"""
-
-    # Shrink & Perturb, Eq. (6)-(7)
     shrink_perturb: bool = True
     """periodic Shrink & Perturb towards the stored initial parameters (Lines 18-19)"""
     shrink_perturb_interval: int = 2000
@@ -132,8 +67,33 @@ class Args:
     """target critics at an S&P event: the same interpolation towards phi_0 (alpha = 0 is then SR-SAC's reset), or untouched"""
     shrink_perturb_optimizer: Literal["keep", "reset"] = "keep"
     """Adam moments of the networks S&P touches: kept (as BBF does) or zeroed"""
+    # REDQ (Section 2.2, Appendix C; REDQ's official code)
+    buffer_size: int = 1_000_000
+    """replay buffer capacity (transitions)"""
+    batch_size: int = 256
+    """minibatch size |B| of each gradient update"""
+    learning_starts: Optional[int] = None
+    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
+    gamma: float = 0.99
+    """discount factor"""
+    rho: float = 0.995
+    """Polyak factor of the target critics (Line 12): target <- rho * target + (1 - rho) * online"""
+    q_lr: float = 3e-4
+    """Adam learning rate of the critics"""
+    policy_lr: float = 3e-4
+    """Adam learning rate of the actor"""
+    alpha_lr: float = 3e-4
+    """Adam learning rate of the temperature beta"""
+    hidden_dim: int = 256
+    """width of the two hidden layers of actor and critics"""
+    autotune: bool = True
+    """automatic entropy tuning of the temperature beta"""
+    init_temperature: float = 1.0
+    """initial temperature beta (kept fixed with --no-autotune)"""
+    target_entropy: Optional[float] = None
+    """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
 
-    # Evaluation and diagnostics
+    # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
     """env steps between evaluations (0 = off)"""
     eval_episodes: int = 10
@@ -144,75 +104,51 @@ class Args:
     """a neuron is tau-dormant when its normalised score (Eq. 5) is <= tau"""
     dormant_batch_size: int = 256
     """replay samples scored by the dormant metric (at least 256)"""
+    log_interval: int = 100
+    """env steps between two logs of losses and SPS"""
+    exp_name: str = "scaleac_state"
+    """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
+    track: bool = False
+    """log to Weights & Biases (needs the `track` extra)"""
+    wandb_project_name: str = "scaleac-clean"
+    """the Weights & Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (team)"""
+    capture_video: bool = False
+    """record the first episode of each evaluation to `videos/{run_name}` (headless, MUJOCO_GL=egl)"""
+    progress_bar: bool = True
+    """show a progress bar (only when stdout is a terminal)"""
+
+    # Run infrastructure
+    seed: int = 1
+    """seed of the experiment (Python, NumPy, torch and the environments)"""
+    torch_deterministic: bool = True
+    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    num_threads: int = 0
+    """torch CPU threads (0 = torch's default)"""
+    max_episode_steps: Optional[int] = None
+    """override the environment's time limit (None = its own: 1000 steps for MuJoCo and DMC)"""
+    checkpoint_interval: int = 10_000
+    """env steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
+    resume: Optional[str] = None
+    """continue the run of this checkpoint (a checkpoint file or its run directory)"""
+    save_model: bool = False
+    """at the end, also save the actor and critics alone to `runs/{run_name}/{exp_name}.model`"""
+    compile: bool = False
+    """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
+    cudagraphs: bool = False
+    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
 
 
 # ---------------------------------------------------------------------------------------------
-# Input checks: one line naming the flag, before any environment or network is built
+# Suite defaults: Appendix C, and the settings of the codebase the paper ran each suite on (Appendix B)
 # ---------------------------------------------------------------------------------------------
-ENV_ID_HELP = (
-    "a Gymnasium MuJoCo id such as Hopper-v5, Walker2d-v5, Ant-v5, Humanoid-v5, "
-    "or a DeepMind Control task as domain-task such as walker-walk, dog-run, humanoid-walk, ball_in_cup-catch"
-)
-
-
-def dmc_task(env_id: str) -> Optional[tuple]:
-    """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
-    if env_id in gym.registry or "-" not in env_id:
-        return None
-    from dm_control import suite
-
-    domain, task = env_id.split("-", 1)
-    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
-
-
-def check_env_id(env_id: str) -> None:
-    if env_id in gym.registry or dmc_task(env_id) is not None:
-        return
-    raise ValueError(f"--env-id {env_id!r} is not a known environment: use {ENV_ID_HELP}")
-
-
-def validate_args(args: Args) -> None:
-    """Raise ValueError with a one-line message naming the offending flag."""
-
-    def require(ok: bool, flag: str, allowed: str, value) -> None:
-        if not ok:
-            raise ValueError(f"{flag} must be {allowed} (got {value!r})")
-
-    require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
-    require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
-            f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
-    require(args.replay_ratio >= 1, "--replay-ratio", "an integer >= 1", args.replay_ratio)
-    require(args.policy_update_interval is None or args.policy_update_interval >= 1, "--policy-update-interval",
-            "an integer >= 1 or None (suite default)", args.policy_update_interval)
-    require(0.0 <= args.shrink_perturb_alpha <= 1.0, "--shrink-perturb-alpha", "in [0, 1]", args.shrink_perturb_alpha)
-    require(args.shrink_perturb_interval >= 1, "--shrink-perturb-interval", "an integer >= 1 (env steps)",
-            args.shrink_perturb_interval)
-    require(args.ras_low >= 0.0, "--ras-low", "in [0, --ras-high]", args.ras_low)
-    require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
-    require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
-    require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
-    require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
-    require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
-    require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
-    require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
-    require(args.learning_starts is None or args.learning_starts >= 0, "--learning-starts",
-            "an integer >= 0 or None (suite default)", args.learning_starts)
-    require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
-    require(args.buffer_size >= 1, "--buffer-size", "an integer >= 1", args.buffer_size)
-    require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
-    require(0.0 <= args.rho <= 1.0, "--rho", "in [0, 1]", args.rho)
-    require(args.init_temperature > 0.0, "--init-temperature", "> 0", args.init_temperature)
-    require(args.log_interval >= 1, "--log-interval", "an integer >= 1", args.log_interval)
-    require(args.max_episode_steps is None or args.max_episode_steps >= 1, "--max-episode-steps",
-            "an integer >= 1 or None", args.max_episode_steps)
-    require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
-    require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
-    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
-                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
-            args.run_name)
-    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
-            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-    check_env_id(args.env_id)
+# REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
+MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 
 
 def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
@@ -232,87 +168,6 @@ def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
             target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
     return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "policy_update_interval": interval,
             "shrink_perturb_networks": networks, "target_entropy": target_entropy}
-
-
-# ---------------------------------------------------------------------------------------------
-# Environments
-# ---------------------------------------------------------------------------------------------
-class DMCEnv(gym.Env):
-    """A DeepMind Control Suite task as a Gymnasium env.
-
-    Observations: the task's observation dict flattened to float32 in the order of its
-    `observation_spec()` (the order the task defines), each entry raveled. Actions in [-1, 1],
-    rescaled linearly to the task's bounds. A time-limit end (discount 1) is a truncation; an
-    end with discount 0 is a termination.
-    """
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
-
-    def __init__(self, domain: str, task: str, seed: int, render_mode=None, render_size=480, time_limit=None):
-        from dm_control import suite
-
-        task_kwargs = {"random": seed} if time_limit is None else {"random": seed, "time_limit": time_limit}
-        self._env = suite.load(domain, task, task_kwargs=task_kwargs)
-        self.render_mode = render_mode
-        self._render_size = render_size
-        self._camera_id = 2 if domain == "quadruped" else 0
-        spec = self._env.observation_spec()
-        self._obs_keys = list(spec.keys())
-        obs_dim = sum(int(np.prod(s.shape)) for s in spec.values())
-        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
-        act = self._env.action_spec()
-        self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, act.shape, np.float32)
-
-    def _flatten(self, observation) -> np.ndarray:
-        return np.concatenate([np.asarray(observation[k], dtype=np.float32).ravel() for k in self._obs_keys])
-
-    def time_step_to_gym(self, time_step):
-        """(obs, reward, terminated, truncated) of a dm_env TimeStep."""
-        terminated = bool(time_step.last() and time_step.discount == 0.0)
-        truncated = bool(time_step.last() and not terminated)
-        return self._flatten(time_step.observation), float(time_step.reward or 0.0), terminated, truncated
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._env.task.random.seed(seed)
-        return self._flatten(self._env.reset().observation), {}
-
-    def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
-        obs, reward, terminated, truncated = self.time_step_to_gym(self._env.step(action))
-        return obs, reward, terminated, truncated, {}
-
-    def render(self):
-        size = self._render_size
-        return self._env.physics.render(height=size, width=size, camera_id=self._camera_id)
-
-
-def configure_rendering(capture_video: bool) -> None:
-    """Headless MuJoCo rendering: EGL when frames are needed, no GL context otherwise.
-    Must run before dm_control is first imported; a MUJOCO_GL set by the user wins."""
-    os.environ.setdefault("MUJOCO_GL", "egl" if capture_video else "disable")
-
-
-def make_env(env_id: str, seed: int, capture_video: bool = False, video_folder: str = "videos",
-             max_episode_steps: Optional[int] = None):
-    """One environment (no vector env: a single env has no autoreset step to keep out of the buffer)."""
-    render_mode = "rgb_array" if capture_video else None
-    task = dmc_task(env_id)
-    if task is not None:
-        env = DMCEnv(*task, seed=seed, render_mode=render_mode)
-        if max_episode_steps is not None:
-            env = gym.wrappers.TimeLimit(env, max_episode_steps)
-    else:
-        env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_episode_steps)
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise ValueError(f"--env-id {env_id!r} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
-    if capture_video:
-        env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: True, disable_logger=True)
-    env.action_space.seed(seed)
-    return env
 
 
 # ---------------------------------------------------------------------------------------------
@@ -456,28 +311,6 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         self.size_tensor.fill_(self.size)
 
-    FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        return {"ptr": self.ptr, "size": self.size, "capacity": self.capacity,
-                **{k: getattr(self, k)[: self.size].clone() for k in self.FIELDS}}
-
-    def load_state_dict(self, state: dict) -> None:
-        size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in self.FIELDS}
-        if state["capacity"] != self.capacity:  # another capacity (a longer run): the newest, oldest first
-            order = torch.arange(size)
-            if size == state["capacity"]:  # the ring had wrapped: its oldest transition sits at ptr
-                order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])
-            order = order[-self.capacity:]
-            data = {k: v[order] for k, v in data.items()}
-            size = len(order)
-            ptr = size % self.capacity
-        for k in self.FIELDS:
-            getattr(self, k)[:size] = data[k]
-        self.ptr, self.size = ptr, size
-        self.size_tensor.fill_(self.size)
-
     def sample(self, batch_size: int, generator: Optional[torch.Generator] = None) -> dict:
         """A minibatch of transitions drawn uniformly (with replacement) from the filled part."""
         return self.gather(uniform_indices(batch_size, self.size_tensor, generator))
@@ -545,6 +378,9 @@ def shrink_perturb_(params: list, initial_params: list, alpha: float) -> None:
     torch._foreach_lerp_(params, initial_params, 1.0 - alpha)
 
 
+# ---------------------------------------------------------------------------------------------
+# ScaleAC: REDQ's losses and updates, and Shrink & Perturb
+# ---------------------------------------------------------------------------------------------
 class ScaleAC:
     """REDQ's actor, N critics, N target critics and temperature, plus the stored initial
     parameters theta_0 (actor) and phi_0 (critics) that Shrink & Perturb returns towards."""
@@ -570,32 +406,10 @@ class ScaleAC:
             "actor": [p.detach().clone() for p in self.actor.parameters()],
             "qf": [p.detach().clone() for p in self.qf.parameters()],
         }
-        # set on the device when a loss or Q value is not finite (read once per env step, see guard_finite)
-        self.nonfinite = torch.zeros(len(NONFINITE_QUANTITIES), dtype=torch.bool, device=device)
-        self.update_steps = None  # (buffer, args, critic step, critic + actor step), built on first use
 
     def param_groups(self) -> dict:
         return {"actor": list(self.actor.parameters()), "critic": list(self.qf.parameters()),
                 "critic_target": list(self.qf_target.parameters()), "log_alpha": [self.log_alpha]}
-
-    def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "qf": self.qf.state_dict(), "qf_target": self.qf_target.state_dict(),
-                "log_alpha": self.log_alpha.detach().clone(), "q_optimizer": self.q_optimizer.state_dict(),
-                "actor_optimizer": self.actor_optimizer.state_dict(), "alpha_optimizer": self.alpha_optimizer.state_dict(),
-                "initial_params": self.initial_params}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.actor.load_state_dict(state["actor"])
-        self.qf.load_state_dict(state["qf"])
-        self.qf_target.load_state_dict(state["qf_target"])
-        with torch.no_grad():
-            self.log_alpha.copy_(state["log_alpha"])
-            for name, tensors in state["initial_params"].items():
-                for mine, stored in zip(self.initial_params[name], tensors):
-                    mine.copy_(stored)
-        self.q_optimizer.load_state_dict(state["q_optimizer"])
-        self.actor_optimizer.load_state_dict(state["actor_optimizer"])
-        self.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -621,8 +435,6 @@ class ScaleAC:
         self.q_optimizer.zero_grad(set_to_none=True)
         qf_loss.backward()
         self.q_optimizer.step()
-        self.nonfinite[0] |= ~torch.isfinite(qf_loss.detach())
-        self.nonfinite[1] |= ~torch.isfinite(q_values.detach()).all()
         return {"qf_loss": qf_loss.detach() / self.args.num_critics, "q_values": q_values.detach().mean(),
                 "q_ensemble_std": q_values.detach().std(dim=0).mean()}
 
@@ -641,14 +453,12 @@ class ScaleAC:
         actor_loss.backward()
         self.actor_optimizer.step()
         self.qf.requires_grad_(True)
-        self.nonfinite[2] |= ~torch.isfinite(actor_loss.detach())
         stats = {"actor_loss": actor_loss.detach(), "entropy": -log_prob.detach().mean()}
         if self.args.autotune:
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
             self.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_optimizer.step()
-            self.nonfinite[3] |= ~torch.isfinite(alpha_loss.detach())
             stats["alpha_loss"] = alpha_loss.detach()
         return stats
 
@@ -682,6 +492,620 @@ class ScaleAC:
         return out
 
 
+# ---------------------------------------------------------------------------------------------
+# Training: Algorithm 1
+# ---------------------------------------------------------------------------------------------
+def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
+    """Runs (or resumes) one training run (Algorithm 1). Returns the agent, buffer and counters
+    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
+    args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
+    env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
+    eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video,
+                        os.path.join("videos", os.path.basename(run_dir)), args.max_episode_steps)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    resolved = suite_defaults(args, act_dim)
+    learning_starts, policy_update_interval = resolved["learning_starts"], resolved["policy_update_interval"]
+    agent = ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device,
+                    resolved["target_entropy"])  # Line 1
+    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+    action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
+    # measurements draw their replay samples from their own generator: measuring never changes the run
+    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
+    counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
+    global_step = counters.get("global_step", 0)
+    critic_updates, actor_updates = counters.get("critic_updates", 0), counters.get("actor_updates", 0)
+    shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
+    critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
+    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
+    checkpoints = Checkpoints(args, run_dir, global_step)
+
+    def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+        checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
+            global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
+            shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
+            needs_reset=True))
+
+    with log, stop_signals() as stop, closing(env), closing(eval_env):
+        needs_reset = True
+        for global_step in range(global_step + 1, args.total_timesteps + 1):  # Line 2: t = global_step
+            if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
+                obs, _ = env.reset(seed=args.seed if global_step == 1 else None)
+                episodic_return, episodic_length, needs_reset = 0.0, 0, False
+            # Line 3: a_t ~ pi_theta(.|s_t) (uniform random during warm-up)
+            action = env.action_space.sample() if global_step <= learning_starts else agent.actor.act(obs)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
+            # Line 4: D <- D u {(s_t, a_t, r_t, s_t+1)}; s' is the real next state even at a time-limit end
+            rb.add(obs, (action - action_bias) / action_scale, reward, next_obs, terminated)
+            obs, needs_reset = next_obs, terminated or truncated
+            if needs_reset:
+                log.episode(episodic_return, episodic_length, global_step)
+
+            if global_step > learning_starts:
+                log.start_clock(global_step)
+                for n_rr in range(1, args.replay_ratio + 1):  # Line 5
+                    if n_rr % policy_update_interval == 0 or n_rr == args.replay_ratio:  # Line 14
+                        stats = critic_and_actor_step()  # Lines 6-12, then Line 15
+                        actor_updates += 1
+                    else:
+                        stats = critic_step()  # Lines 6-12
+                critic_updates += args.replay_ratio
+                check_finite(stats, agent, global_step, critic_updates, checkpoints.path)  # appendix
+                if global_step % args.log_interval == 0:
+                    log.losses(stats, agent.alpha.item(), global_step, gradient_updates=critic_updates,
+                               actor_updates=actor_updates)
+
+            # measurements see the agent as trained up to step t: before an S&P that falls on it
+            if args.dormant_interval and global_step % args.dormant_interval == 0:
+                log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+            if args.eval_interval and global_step % args.eval_interval == 0:
+                last_eval = log.evaluation(evaluate(agent.actor, eval_env, args.eval_episodes,
+                                                    args.seed + 10_000 + global_step), global_step)
+
+            # Lines 18-19: Shrink & Perturb every T_R env steps
+            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
+                data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
+                if data is not None:
+                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_shrink_perturb")
+                agent.shrink_perturb(resolved["shrink_perturb_networks"])  # Line 19
+                if data is not None:  # the same samples: the drop S&P causes
+                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
+                shrink_perturb_steps.append(global_step)
+                log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
+            log.step()
+
+            if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
+                save(mid_episode=False)
+            if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
+                save(mid_episode=not needs_reset)
+                raise KeyboardInterrupt(stop[0])
+        save(mid_episode=not needs_reset)  # the end of a run is always kept
+        if args.save_model:
+            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_dim, act_dim)
+    return {"agent": agent, "buffer": rb, "critic_updates": critic_updates, "actor_updates": actor_updates,
+            "shrink_perturb_steps": shrink_perturb_steps, "resolved": resolved, "run_dir": run_dir,
+            "last_eval": last_eval, "checkpoint_path": checkpoints.path}
+
+
+def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
+    """Returns of `num_episodes` episodes with the policy's mean action."""
+    returns = []
+    for episode in range(num_episodes):
+        obs, _ = env.reset(seed=seed + episode)
+        done, episodic_return = False, 0.0
+        while not done:
+            obs, reward, terminated, truncated, _ = env.step(actor.act(obs, deterministic=True))
+            episodic_return += float(reward)
+            done = terminated or truncated
+        returns.append(episodic_return)
+    return returns
+
+
+# =============================================================================================
+# Appendix: what the paper does not describe. Environment wrappers, input checks, checkpoint and
+# resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
+# =============================================================================================
+# ---------------------------------------------------------------------------------------------
+# Environments
+# ---------------------------------------------------------------------------------------------
+class DMCEnv(gym.Env):
+    """A DeepMind Control Suite task as a Gymnasium env.
+
+    Observations: the task's observation dict flattened to float32 in the order of its
+    `observation_spec()` (the order the task defines), each entry raveled. Actions in [-1, 1],
+    rescaled linearly to the task's bounds. A time-limit end (discount 1) is a truncation; an
+    end with discount 0 is a termination.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, domain: str, task: str, seed: int, render_mode=None, render_size=480, time_limit=None):
+        from dm_control import suite
+
+        task_kwargs = {"random": seed} if time_limit is None else {"random": seed, "time_limit": time_limit}
+        self._env = suite.load(domain, task, task_kwargs=task_kwargs)
+        self.render_mode = render_mode
+        self._render_size = render_size
+        self._camera_id = 2 if domain == "quadruped" else 0
+        spec = self._env.observation_spec()
+        self._obs_keys = list(spec.keys())
+        obs_dim = sum(int(np.prod(s.shape)) for s in spec.values())
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        act = self._env.action_spec()
+        self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, act.shape, np.float32)
+
+    def _flatten(self, observation) -> np.ndarray:
+        return np.concatenate([np.asarray(observation[k], dtype=np.float32).ravel() for k in self._obs_keys])
+
+    def time_step_to_gym(self, time_step):
+        """(obs, reward, terminated, truncated) of a dm_env TimeStep."""
+        terminated = bool(time_step.last() and time_step.discount == 0.0)
+        truncated = bool(time_step.last() and not terminated)
+        return self._flatten(time_step.observation), float(time_step.reward or 0.0), terminated, truncated
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._env.task.random.seed(seed)
+        return self._flatten(self._env.reset().observation), {}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
+        obs, reward, terminated, truncated = self.time_step_to_gym(self._env.step(action))
+        return obs, reward, terminated, truncated, {}
+
+    def render(self):
+        size = self._render_size
+        return self._env.physics.render(height=size, width=size, camera_id=self._camera_id)
+
+
+def configure_rendering(capture_video: bool) -> None:
+    """Headless MuJoCo rendering: EGL when frames are needed, no GL context otherwise.
+    Must run before dm_control is first imported; a MUJOCO_GL set by the user wins."""
+    os.environ.setdefault("MUJOCO_GL", "egl" if capture_video else "disable")
+
+
+def make_env(env_id: str, seed: int, capture_video: bool = False, video_folder: str = "videos",
+             max_episode_steps: Optional[int] = None):
+    """One environment (no vector env: a single env has no autoreset step to keep out of the buffer)."""
+    render_mode = "rgb_array" if capture_video else None
+    task = dmc_task(env_id)
+    if task is not None:
+        env = DMCEnv(*task, seed=seed, render_mode=render_mode)
+        if max_episode_steps is not None:
+            env = gym.wrappers.TimeLimit(env, max_episode_steps)
+    else:
+        env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_episode_steps)
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise ValueError(f"--env-id {env_id!r} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
+    if capture_video:
+        env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: True, disable_logger=True)
+    env.action_space.seed(seed)
+    return env
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks: one line naming the flag, before any environment or network is built
+# ---------------------------------------------------------------------------------------------
+ENV_ID_HELP = (
+    "a Gymnasium MuJoCo id such as Hopper-v5, Walker2d-v5, Ant-v5, Humanoid-v5, "
+    "or a DeepMind Control task as domain-task such as walker-walk, dog-run, humanoid-walk, ball_in_cup-catch"
+)
+
+
+def dmc_task(env_id: str) -> Optional[tuple]:
+    """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
+    if env_id in gym.registry or "-" not in env_id:
+        return None
+    from dm_control import suite
+
+    domain, task = env_id.split("-", 1)
+    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
+
+
+def check_env_id(env_id: str) -> None:
+    if env_id in gym.registry or dmc_task(env_id) is not None:
+        return
+    raise ValueError(f"--env-id {env_id!r} is not a known environment: use {ENV_ID_HELP}")
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError with a one-line message naming the offending flag."""
+
+    def require(ok: bool, flag: str, allowed: str, value) -> None:
+        if not ok:
+            raise ValueError(f"{flag} must be {allowed} (got {value!r})")
+
+    require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
+    require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
+            f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
+    require(args.replay_ratio >= 1, "--replay-ratio", "an integer >= 1", args.replay_ratio)
+    require(args.policy_update_interval is None or args.policy_update_interval >= 1, "--policy-update-interval",
+            "an integer >= 1 or None (suite default)", args.policy_update_interval)
+    require(0.0 <= args.shrink_perturb_alpha <= 1.0, "--shrink-perturb-alpha", "in [0, 1]", args.shrink_perturb_alpha)
+    require(args.shrink_perturb_interval >= 1, "--shrink-perturb-interval", "an integer >= 1 (env steps)",
+            args.shrink_perturb_interval)
+    require(args.ras_low >= 0.0, "--ras-low", "in [0, --ras-high]", args.ras_low)
+    require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
+    require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
+    require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
+    require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
+    require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
+    require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
+    require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
+    require(args.learning_starts is None or args.learning_starts >= 0, "--learning-starts",
+            "an integer >= 0 or None (suite default)", args.learning_starts)
+    require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
+    require(args.buffer_size >= 1, "--buffer-size", "an integer >= 1", args.buffer_size)
+    require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
+    require(0.0 <= args.rho <= 1.0, "--rho", "in [0, 1]", args.rho)
+    require(args.init_temperature > 0.0, "--init-temperature", "> 0", args.init_temperature)
+    require(args.log_interval >= 1, "--log-interval", "an integer >= 1", args.log_interval)
+    require(args.max_episode_steps is None or args.max_episode_steps >= 1, "--max-episode-steps",
+            "an integer >= 1 or None", args.max_episode_steps)
+    require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
+    require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
+    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
+                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
+            args.run_name)
+    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
+            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+    check_env_id(args.env_id)
+
+
+# ---------------------------------------------------------------------------------------------
+# Starting a run: checks, resume, run directory, seeds
+# ---------------------------------------------------------------------------------------------
+def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
+    """(args, run_dir, checkpoint or None, device): the flags checked (and, with --resume, merged
+    with the checkpoint's), the run directory made and writable, generators seeded."""
+    validate_args(args)
+    checkpoint = None
+    if args.resume:
+        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
+        args = resume_args(args, checkpoint["args"], explicit)
+        run_dir = os.path.dirname(checkpoint["path"])
+        validate_args(args)
+    if args.num_threads:
+        torch.set_num_threads(args.num_threads)
+    configure_rendering(args.capture_video)
+    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
+        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        for k in range(2, 1000):
+            if not os.path.exists(run_dir):
+                break
+            run_dir = f"{base}_{k}"
+    run_dir = run_dir or os.path.join("runs", args.run_name)
+    if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+        raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
+                              f"continue it with --resume {run_dir}, or choose another name")
+    try:  # an unwritable run directory fails now, not after hours of training
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, ".write_test"), "w") as f:
+            f.write("ok")
+        os.remove(os.path.join(run_dir, ".write_test"))
+    except OSError as error:
+        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
+    seed_everything(args.seed, args.torch_deterministic)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if device.type == "cpu":
+        keep_freed_cpu_memory()
+    return args, run_dir, checkpoint, device
+
+
+def seed_everything(seed: int, torch_deterministic: bool) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = torch_deterministic
+    torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
+
+
+class stop_signals:
+    """SIGTERM / SIGINT (pre-emption, Ctrl-C) while the block runs: the signal is noted in the list
+    the block gets, so the loop can finish its step, checkpoint and stop."""
+
+    def __enter__(self) -> list:
+        self.received = []
+        self.previous = {sig: signal.signal(sig, lambda signum, frame: self.received.append(signum))
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+        return self.received
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging: TensorBoard (W&B with --track), the progress bar, SPS
+# ---------------------------------------------------------------------------------------------
+def hyperparameter_table(values: dict) -> str:
+    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
+
+
+class RunLog:
+    def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
+        if args.track:
+            import wandb
+
+            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                       config={**vars(args), **resolved}, name=os.path.basename(run_dir), save_code=True,
+                       id=os.path.basename(run_dir), resume="allow")
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(run_dir, purge_step=resumed_at + 1 if resumed_at is not None else None)
+        if resumed_at is None:  # the logged hyperparameters include the suite defaults actually used
+            self.writer.add_text("hyperparameters",
+                                 hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
+        self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
+                             disable=None if args.progress_bar else True, file=sys.stdout)
+        self.postfix = {}
+        self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.progress.close()
+        self.writer.close()
+
+    def scalars(self, values: dict, step: int, suffix: str = "") -> None:
+        for key, value in values.items():
+            self.writer.add_scalar(key + suffix, float(value), step)
+
+    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
+        self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
+
+    def start_clock(self, step: int) -> None:
+        """At every learning step; the first in this process starts the SPS clock (the warm-up is left out)."""
+        if self.sps_origin is None:
+            self.sps_origin = (time.time(), step - 1)
+
+    def losses(self, stats: dict, alpha: float, step: int, **counts) -> None:
+        self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
+        sps = int((step - self.sps_origin[1]) / max(time.time() - self.sps_origin[0], 1e-9))
+        self.scalars({"losses/alpha": alpha, "charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
+        self.postfix["SPS"] = sps
+        self.progress.set_postfix(self.postfix, refresh=False)
+
+    def evaluation(self, returns: list, step: int) -> float:
+        mean = float(np.mean(returns))
+        self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
+        self.postfix["eval"] = f"{mean:.1f}"
+        self.progress.set_postfix(self.postfix, refresh=False)
+        return mean
+
+    def step(self) -> None:
+        self.progress.update(1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints: everything a run needs to continue, written atomically, read without running code
+# ---------------------------------------------------------------------------------------------
+CHECKPOINT_NAME = "checkpoint.pt"
+# flags that may change when a run is resumed; every other flag must match the checkpoint
+RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
+                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
+                   "run_name"}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be written, read or used: the message says why."""
+
+
+class NonFiniteError(RuntimeError):
+    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
+
+
+def agent_state(agent: ScaleAC) -> dict:
+    return {"actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(), "qf_target": agent.qf_target.state_dict(),
+            "log_alpha": agent.log_alpha.detach().clone(), "q_optimizer": agent.q_optimizer.state_dict(),
+            "actor_optimizer": agent.actor_optimizer.state_dict(), "alpha_optimizer": agent.alpha_optimizer.state_dict(),
+            "initial_params": agent.initial_params}
+
+
+def load_agent_state(agent: ScaleAC, state: dict) -> None:
+    agent.actor.load_state_dict(state["actor"])
+    agent.qf.load_state_dict(state["qf"])
+    agent.qf_target.load_state_dict(state["qf_target"])
+    with torch.no_grad():
+        agent.log_alpha.copy_(state["log_alpha"])
+        for name, tensors in state["initial_params"].items():
+            for mine, stored in zip(agent.initial_params[name], tensors):
+                mine.copy_(stored)
+    agent.q_optimizer.load_state_dict(state["q_optimizer"])
+    agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
+    agent.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+
+
+BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
+
+
+def buffer_state(rb: ReplayBuffer) -> dict:
+    """The filled part only."""
+    return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
+            **{k: getattr(rb, k)[: rb.size].clone() for k in BUFFER_FIELDS}}
+
+
+def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
+    size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in BUFFER_FIELDS}
+    if state["capacity"] != rb.capacity:  # another capacity (a longer run): the newest, oldest first
+        order = torch.arange(size)
+        if size == state["capacity"]:  # the ring had wrapped: its oldest transition sits at ptr
+            order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])
+        order = order[-rb.capacity:]
+        data = {k: v[order] for k, v in data.items()}
+        size = len(order)
+        ptr = size % rb.capacity
+    for k in BUFFER_FIELDS:
+        getattr(rb, k)[:size] = data[k]
+    rb.ptr, rb.size = ptr, size
+    rb.size_tensor.fill_(rb.size)
+
+
+def generator_state(rng) -> list:
+    """A NumPy RandomState's state as tensors and plain numbers (weights_only loads it)."""
+    name, keys, pos, has_gauss, gauss = rng.get_state()
+    return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
+
+
+def rng_states(env, measure_rng: torch.Generator) -> dict:
+    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
+    (its reset noise and its action space's sampler); the evaluation env is reseeded at every evaluation."""
+    version, internal, gauss = random.getstate()
+    states = {"python": [version, list(internal), gauss], "numpy": generator_state(np.random),
+              "torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
+              "env": env.unwrapped.np_random.bit_generator.state,
+              "action_space": env.action_space.np_random.bit_generator.state}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    if isinstance(env.unwrapped, DMCEnv):
+        states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
+    return states
+
+
+def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
+    random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
+    s = states["numpy"]
+    np.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+    torch.set_rng_state(states["torch"])
+    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        measure_rng.set_state(states["measure"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+    env.unwrapped.np_random.bit_generator.state = states["env"]
+    env.action_space.np_random.bit_generator.state = states["action_space"]
+    if "dmc_task" in states:
+        s = states["dmc_task"]
+        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+
+
+def restore_run(checkpoint: dict, agent: ScaleAC, rb: ReplayBuffer, env, measure_rng: torch.Generator) -> dict:
+    """Agent, buffer and generators as the checkpoint left them; returns its counters."""
+    load_agent_state(agent, checkpoint["agent"])
+    load_buffer_state(rb, checkpoint["buffer"])
+    set_rng_states(checkpoint["rng"], env, measure_rng)
+    return checkpoint["run"]
+
+
+class Checkpoints:
+    """Where and when the run's checkpoints go: every `--checkpoint-interval` env steps, at the first
+    episode end past each multiple (no env state pending), and at a stop or the end."""
+
+    def __init__(self, args: Args, run_dir: str, global_step: int):
+        self.args, self.path = args, os.path.join(run_dir, CHECKPOINT_NAME)
+        self.next = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval if args.checkpoint_interval else 0
+
+    def due(self, global_step: int, episode_done: bool) -> bool:
+        return bool(self.args.checkpoint_interval) and episode_done and global_step >= self.next
+
+    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict) -> None:
+        params = non_finite_parameters(agent.param_groups())
+        if params:  # a checkpoint is never written over the last good one with broken parameters
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
+                                 f"the last good checkpoint {self.path} is kept")
+        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
+                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
+                         "run": counters}, self.path)
+        if self.args.checkpoint_interval and counters["global_step"] >= self.next:
+            self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
+
+
+def save_checkpoint(state: dict, path: str) -> None:
+    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
+    full disk during the write leaves the previous checkpoint whole."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError as error:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise CheckpointError(f"could not write the checkpoint {path} ({error.strerror or error}); "
+                              "the previous checkpoint, if any, is intact") from None
+
+
+def load_checkpoint(path: str, script: str, device) -> dict:
+    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
+    crafted file cannot run code. `path` is the file or the run directory holding it."""
+    if os.path.isdir(path):
+        path = os.path.join(path, CHECKPOINT_NAME)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:  # an unpickler refusal, a truncated file, ...
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
+    if not isinstance(state, dict) or state.get("script") != script:
+        found = state.get("script") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
+    state["path"] = path
+    return state
+
+
+def explicit_flags(argv: list) -> set:
+    """Args fields named on the command line (so that a resumed run can tell them from defaults)."""
+    names = set()
+    for word in argv:
+        if word.startswith("--"):
+            flag = word[2:].split("=", 1)[0]
+            flag = flag[3:] if flag.startswith("no-") else flag
+            names.add(flag.replace("-", "_"))
+    return names
+
+
+def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
+    """The checkpoint's Args, with the resumable flags given now. A flag named now (or any field,
+    when called from Python) that differs from the checkpoint is refused, naming each difference."""
+    current = vars(args)
+    named = set(current) if explicit is None else explicit & set(current)
+    differ = [f"--{k.replace('_', '-')} {current[k]!r} (checkpoint: {stored.get(k)!r})"
+              for k in sorted(named - RESUMABLE_FLAGS) if k in stored and current[k] != stored[k]]
+    if differ:
+        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
+    merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
+    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite guard: one look per env step at the last update's losses and at the parameters
+# ---------------------------------------------------------------------------------------------
+def non_finite_parameters(modules: dict) -> list:
+    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
+
+
+def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
+    """Stops the run at the first env step that leaves a non-finite loss (of its last update) or
+    parameter (one host read per env step); a non-finite value in an earlier update of the step
+    shows in the parameters."""
+    groups = agent.param_groups()
+    finite = torch.stack([torch.isfinite(v).all() for v in stats.values()] +
+                         [torch.isfinite(p).all() for params in groups.values() for p in params])
+    if bool(finite.all()):
+        return
+    bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
+    params = non_finite_parameters(groups)
+    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
+    raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
+                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Speed: one update as one function (--compile, --cudagraphs); the CPU allocator
+# ---------------------------------------------------------------------------------------------
 def make_update_step(agent: ScaleAC, rb: ReplayBuffer, args: Args, with_actor: bool):
     """One gradient update, Lines 6-12 (and 15 when `with_actor`), as one function of no
     arguments, so that it can be compiled or captured as a CUDA graph whole."""
@@ -730,171 +1154,6 @@ class CudaGraphed:
         return self.out
 
 
-def updates_for_one_env_step(agent: ScaleAC, rb: ReplayBuffer, args: Args, policy_update_interval: int):
-    """Lines 5-17: N_RR critic updates; the actor on every T_theta-th one and on the last one.
-    Returns (critic updates, actor updates, the last losses)."""
-    cached = agent.update_steps
-    if cached is None or cached[0] is not rb or cached[1] is not args:  # built once per run (compiled/captured once)
-        agent.update_steps = (rb, args, make_update_step(agent, rb, args, False), make_update_step(agent, rb, args, True))
-    critic_step, critic_and_actor_step = agent.update_steps[2:]
-    stats, actor_updates = {}, 0
-    for n_rr in range(1, args.replay_ratio + 1):  # Line 5
-        if n_rr % policy_update_interval == 0 or n_rr == args.replay_ratio:  # Line 14
-            stats.update(critic_and_actor_step())
-            actor_updates += 1
-        else:
-            stats.update(critic_step())
-    return args.replay_ratio, actor_updates, stats
-
-
-def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
-    """Returns of `num_episodes` episodes with the policy's mean action."""
-    returns = []
-    for episode in range(num_episodes):
-        obs, _ = env.reset(seed=seed + episode)
-        done, episodic_return = False, 0.0
-        while not done:
-            obs, reward, terminated, truncated, _ = env.step(actor.act(obs, deterministic=True))
-            episodic_return += float(reward)
-            done = terminated or truncated
-        returns.append(episodic_return)
-    return returns
-
-
-# ---------------------------------------------------------------------------------------------
-# Checkpoints: everything a run needs to continue, written atomically, read without running code
-# ---------------------------------------------------------------------------------------------
-CHECKPOINT_NAME = "checkpoint.pt"
-# flags that may change when a run is resumed; every other flag must match the checkpoint
-RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name"}
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be written, read or used: the message says why."""
-
-
-class NonFiniteError(RuntimeError):
-    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
-
-
-def explicit_flags(argv: list) -> set:
-    """Args fields named on the command line (so that a resumed run can tell them from defaults)."""
-    names = set()
-    for word in argv:
-        if word.startswith("--"):
-            flag = word[2:].split("=", 1)[0]
-            flag = flag[3:] if flag.startswith("no-") else flag
-            names.add(flag.replace("-", "_"))
-    return names
-
-
-def numpy_rng_state() -> list:
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
-
-
-def set_numpy_rng_state(state: list) -> None:
-    np.random.set_state((state[0], state[1].numpy(), state[2], state[3], state[4]))
-
-
-def rng_states(env, measure_rng: torch.Generator) -> dict:
-    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
-    (its reset noise and its action space's sampler); the evaluation env is reseeded at every evaluation."""
-    version, internal, gauss = random.getstate()
-    states = {"python": [version, list(internal), gauss], "numpy": numpy_rng_state(), "torch": torch.get_rng_state(),
-              "measure": measure_rng.get_state(),
-              "env": env.unwrapped.np_random.bit_generator.state,
-              "action_space": env.action_space.np_random.bit_generator.state}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    if isinstance(env.unwrapped, DMCEnv):
-        name, keys, pos, has_gauss, gauss = env.unwrapped._env.task.random.get_state()
-        states["dmc_task"] = [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
-    return states
-
-
-def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
-    random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
-    set_numpy_rng_state(states["numpy"])
-    torch.set_rng_state(states["torch"])
-    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
-        measure_rng.set_state(states["measure"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-    env.unwrapped.np_random.bit_generator.state = states["env"]
-    env.action_space.np_random.bit_generator.state = states["action_space"]
-    if "dmc_task" in states:
-        s = states["dmc_task"]
-        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
-
-
-def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
-    full disk during the write leaves the previous checkpoint whole."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError as error:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise CheckpointError(f"could not write the checkpoint {path} ({error.strerror or error}); "
-                              "the previous checkpoint, if any, is intact") from None
-
-
-def load_checkpoint(path: str, script: str, device) -> dict:
-    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
-    crafted file cannot run code. `path` is the file or the run directory holding it."""
-    if os.path.isdir(path):
-        path = os.path.join(path, CHECKPOINT_NAME)
-    if not os.path.isfile(path):
-        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:  # an unpickler refusal, a truncated file, ...
-        first_line = (str(error).strip().splitlines() or [""])[0]
-        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
-    if not isinstance(state, dict) or state.get("script") != script:
-        found = state.get("script") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
-    state["path"] = path
-    return state
-
-
-def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
-    """The checkpoint's Args, with the resumable flags given now. A flag named now (or any field,
-    when called from Python) that differs from the checkpoint is refused, naming each difference."""
-    current = vars(args)
-    named = set(current) if explicit is None else explicit & set(current)
-    differ = [f"--{k.replace('_', '-')} {current[k]!r} (checkpoint: {stored.get(k)!r})"
-              for k in sorted(named - RESUMABLE_FLAGS) if k in stored and current[k] != stored[k]]
-    if differ:
-        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
-    merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
-
-
-def non_finite_parameters(modules: dict) -> list:
-    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
-
-
-# ---------------------------------------------------------------------------------------------
-# Training
-# ---------------------------------------------------------------------------------------------
-def hyperparameter_table(values: dict) -> str:
-    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
-
-
 def keep_freed_cpu_memory() -> None:
     """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
     thresholds, so every update page-faults its activations in afresh (docs/benchmarks.md counts
@@ -909,212 +1168,9 @@ def keep_freed_cpu_memory() -> None:
     libc.mallopt(m_trim_threshold, 2**30)
 
 
-def seed_everything(seed: int, torch_deterministic: bool) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = torch_deterministic
-    torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
-
-
-def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
-    """Runs (or resumes) one training run (Algorithm 1). Returns the agent, buffer and counters
-    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
-    validate_args(args)
-    checkpoint = None
-    if args.resume:
-        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
-        args = resume_args(args, checkpoint["args"], explicit)
-        run_dir = os.path.dirname(checkpoint["path"])
-        validate_args(args)
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    configure_rendering(args.capture_video)
-    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
-        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        for k in range(2, 1000):
-            if not os.path.exists(run_dir):
-                break
-            run_dir = f"{base}_{k}"
-    run_dir = run_dir or os.path.join("runs", args.run_name)
-    run_name = os.path.basename(run_dir)
-    checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
-    if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
-        raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "
-                              f"--resume {run_dir}, or choose another name")
-    try:  # an unwritable run directory fails now, not after hours of training
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, ".write_test"), "w") as f:
-            f.write("ok")
-        os.remove(os.path.join(run_dir, ".write_test"))
-    except OSError as error:
-        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
-
-    seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if device.type == "cpu":
-        keep_freed_cpu_memory()
-    env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
-    eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, os.path.join("videos", run_name),
-                        args.max_episode_steps)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    resolved = suite_defaults(args, act_dim)
-    agent = ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device,
-                    resolved["target_entropy"])
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
-    learning_starts = resolved["learning_starts"]
-    # measurements draw their replay samples from their own generator: measuring never changes the run
-    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
-
-    # the run's counters: all of them go into a checkpoint
-    run = {"global_step": 0, "critic_updates": 0, "actor_updates": 0, "shrink_perturb_steps": [],
-           "last_eval": float("nan"), "next_checkpoint": args.checkpoint_interval, "needs_reset": True}
-    if checkpoint is not None:
-        agent.load_state_dict(checkpoint["agent"])
-        rb.load_state_dict(checkpoint["buffer"])
-        run.update(checkpoint["run"])
-        set_rng_states(checkpoint["rng"], env, measure_rng)
-        if args.checkpoint_interval:
-            run["next_checkpoint"] = (run["global_step"] // args.checkpoint_interval + 1) * args.checkpoint_interval
-
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config={**vars(args), **resolved}, name=run_name, save_code=True, id=run_name, resume="allow")
-    from torch.utils.tensorboard import SummaryWriter
-
-    # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
-    writer = SummaryWriter(run_dir, purge_step=run["global_step"] + 1 if checkpoint else None)
-    if checkpoint is None:  # the logged hyperparameters include the suite defaults actually used
-        writer.add_text("hyperparameters",
-                        hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
-
-    def log_dormant(data: dict, suffix: str, global_step: int) -> None:
-        for key, value in agent.dormant(data, args.dormant_tau).items():
-            writer.add_scalar(key + suffix, value, global_step)
-
-    def write_checkpoint(mid_episode: bool) -> None:
-        guard_finite(agent, run["global_step"], run["critic_updates"], checkpoint_path, check_params=True)
-        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(args), "agent": agent.state_dict(),
-                         "buffer": rb.state_dict(), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
-                         "run": {**run, "needs_reset": True}}, checkpoint_path)
-
-    # SIGTERM / SIGINT (pre-emption, Ctrl-C): finish the current env step, checkpoint, exit
-    stop_signal = []
-    previous_handlers = {sig: signal.signal(sig, lambda signum, frame: stop_signal.append(signum))
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
-
-    from tqdm import tqdm
-
-    progress = tqdm(total=args.total_timesteps, initial=run["global_step"], disable=None if args.progress_bar else True,
-                    unit="step", dynamic_ncols=True, file=sys.stdout)
-    postfix, stats = {}, {}
-    sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
-    obs, episodic_return, episodic_length = None, 0.0, 0
-    try:
-        for global_step in range(run["global_step"] + 1, args.total_timesteps + 1):  # Line 2: t = global_step
-            if run["needs_reset"]:  # reset at the start of a step, so a checkpoint never holds a half-done env
-                obs, _ = env.reset(seed=args.seed if global_step == 1 else None)
-                episodic_return, episodic_length, run["needs_reset"] = 0.0, 0, False
-            # Line 3: a_t ~ pi_theta(.|s_t) (uniform random during warm-up)
-            if global_step <= learning_starts:
-                action = env.action_space.sample()
-            else:
-                action = agent.actor.act(obs)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            episodic_return += float(reward)
-            episodic_length += 1
-            # Line 4: D <- D u {(s_t, a_t, r_t, s_t+1)}; s' is the real next state even at a time-limit end
-            rb.add(obs, (action - action_bias) / action_scale, reward, next_obs, terminated)
-            obs = next_obs
-            episode_done = terminated or truncated
-            if episode_done:
-                writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-                writer.add_scalar("charts/episodic_length", episodic_length, global_step)
-                run["needs_reset"] = True
-
-            # Lines 5-17: N_RR critic updates, the actor every T_theta of them
-            if global_step > learning_starts:
-                if sps_origin is None:
-                    sps_origin = (time.time(), global_step - 1)
-                n_critic, n_actor, stats = updates_for_one_env_step(agent, rb, args, resolved["policy_update_interval"])
-                run["critic_updates"] += n_critic
-                run["actor_updates"] += n_actor
-                guard_finite(agent, global_step, run["critic_updates"], checkpoint_path)
-                if global_step % args.log_interval == 0:
-                    for key, value in stats.items():
-                        writer.add_scalar(f"losses/{key}", float(value), global_step)
-                    writer.add_scalar("losses/alpha", agent.alpha.item(), global_step)
-                    sps = int((global_step - sps_origin[1]) / max(time.time() - sps_origin[0], 1e-9))
-                    writer.add_scalar("charts/SPS", sps, global_step)
-                    writer.add_scalar("charts/gradient_updates", run["critic_updates"], global_step)
-                    writer.add_scalar("charts/actor_updates", run["actor_updates"], global_step)
-                    postfix["SPS"] = sps
-                    progress.set_postfix(postfix, refresh=False)
-
-            # measurements see the agent as trained up to step t: before an S&P that falls on it
-            if args.dormant_interval and global_step % args.dormant_interval == 0:
-                log_dormant(rb.sample(args.dormant_batch_size, measure_rng), "", global_step)
-
-            if args.eval_interval and global_step % args.eval_interval == 0:
-                returns = evaluate(agent.actor, eval_env, args.eval_episodes, args.seed + 10_000 + global_step)
-                run["last_eval"] = float(np.mean(returns))
-                writer.add_scalar("eval/episodic_return", run["last_eval"], global_step)
-                writer.add_scalar("eval/episodic_return_std", float(np.std(returns)), global_step)
-                postfix["eval"] = f"{run['last_eval']:.1f}"
-                progress.set_postfix(postfix, refresh=False)
-
-            # Lines 18-19: Shrink & Perturb every T_R env steps
-            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
-                if data is not None:
-                    log_dormant(data, "_before_shrink_perturb", global_step)
-                agent.shrink_perturb(resolved["shrink_perturb_networks"])  # Line 19
-                if data is not None:  # the same samples: the drop S&P causes
-                    log_dormant(data, "_after_shrink_perturb", global_step)
-                run["shrink_perturb_steps"].append(global_step)
-                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
-            progress.update(1)
-            run["global_step"] = global_step
-
-            # periodic checkpoints at the first episode end past each interval: no env state pending
-            if args.checkpoint_interval and episode_done and global_step >= run["next_checkpoint"]:
-                writer.flush()
-                write_checkpoint(mid_episode=False)
-                run["next_checkpoint"] = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval
-            if stop_signal:
-                writer.flush()
-                write_checkpoint(mid_episode=not episode_done)
-                raise KeyboardInterrupt(stop_signal[0])
-        write_checkpoint(mid_episode=not run["needs_reset"])  # the end of a run is always kept
-        if args.save_model:
-            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_dim, act_dim)
-    finally:
-        for sig, handler in previous_handlers.items():
-            signal.signal(sig, handler)
-        progress.close()
-        env.close()
-        eval_env.close()
-        writer.close()
-    return {"agent": agent, "buffer": rb, "critic_updates": run["critic_updates"], "actor_updates": run["actor_updates"],
-            "shrink_perturb_steps": run["shrink_perturb_steps"], "resolved": resolved, "run_dir": run_dir,
-            "last_eval": run["last_eval"], "checkpoint_path": checkpoint_path}
-
-
-def guard_finite(agent, global_step: int, num_updates: int, checkpoint_path: str, check_params: bool = False) -> None:
-    """Stops the run at the first env step whose updates produced a non-finite loss or Q value
-    (one flag per quantity, set on the device: one host read per env step, not per update)."""
-    bad = [name for name, flag in zip(NONFINITE_QUANTITIES, agent.nonfinite.tolist()) if flag]
-    if bad or check_params:
-        params = non_finite_parameters(agent.param_groups())
-        if bad or params:
-            kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
-            raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
-                                 f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none yet'}; {kept}")
-
-
+# ---------------------------------------------------------------------------------------------
+# Model files (--save-model)
+# ---------------------------------------------------------------------------------------------
 def save_model(agent, path: str, obs_dim: int, act_dim: int) -> None:
     """The final actor and critics alone (no buffer, no optimizer): small, for evaluation or video."""
     save_checkpoint({"format": 1, "script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,

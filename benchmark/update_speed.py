@@ -268,11 +268,16 @@ def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None):
     rb = scaleac_state.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
     fill(rb.add, obs_dim, act_dim)
 
+    steps = [scaleac_state.make_update_step(agent, rb, args, with_actor) for with_actor in (False, True)]
+
     def run(n_updates):
-        # one call = one env step's updates (Lines 5-17): replay_ratio critic updates
+        # whole env steps, as the training loop makes them (Lines 5 and 14): replay_ratio critic
+        # updates, the actor with every policy_update_interval-th and the last
         done = 0
         while done < n_updates:
-            done += scaleac_state.updates_for_one_env_step(agent, rb, args, policy_update_interval)[0]
+            for n in range(1, args.replay_ratio + 1):
+                steps[n % policy_update_interval == 0 or n == args.replay_ratio]()
+            done += args.replay_ratio
         return done
 
     return run, args.replay_ratio
@@ -394,8 +399,8 @@ def checkpoint_fixed_bytes():
         rb = scaleac_state.ReplayBuffer(1000, obs_dim, act_dim, "cpu")
         fill(rb.add, obs_dim, act_dim, n=1000)
         for _ in range(2):  # so that the Adam moments exist
-            scaleac_state.updates_for_one_env_step(agent, rb, args, 20)
-        return serialized_bytes(agent.state_dict())
+            scaleac_state.make_update_step(agent, rb, args, with_actor=True)()
+        return serialized_bytes(scaleac_state.agent_state(agent))
 
     rows = {f"scaleac_state {name}": (state_agent(*SIZES[name]), (2 * SIZES[name][0] + SIZES[name][1] + 2) * 4)
             for name in ("Hopper", "Humanoid")}

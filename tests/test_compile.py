@@ -30,12 +30,17 @@ def test_compiled_scaleac_update_matches_eager(inductor_uses_torch_random):
     compiled, rb_c, args_c = build_scaleac(True)
     for p, q in zip(eager.qf.parameters(), compiled.qf.parameters()):
         assert torch.equal(p, q)
+    def env_steps(agent, rb, args):  # 4 env steps of the training loop's Lines 5 and 14
+        steps = [sa.make_update_step(agent, rb, args, with_actor) for with_actor in (False, True)]
+        for _ in range(4):
+            for n in range(1, args.replay_ratio + 1):
+                stats = steps[n % args.policy_update_interval == 0 or n == args.replay_ratio]()
+        return stats
+
     torch.manual_seed(1)
-    for _ in range(4):
-        stats_e = sa.updates_for_one_env_step(eager, rb_e, args_e, args_e.policy_update_interval)[2]
+    stats_e = env_steps(eager, rb_e, args_e)
     torch.manual_seed(1)
-    for _ in range(4):
-        stats_c = sa.updates_for_one_env_step(compiled, rb_c, args_c, args_c.policy_update_interval)[2]
+    stats_c = env_steps(compiled, rb_c, args_c)
     torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
     # Adam divides by sqrt(v): fp32 rounding differences of ~1e-7 can move a weight by up to lr

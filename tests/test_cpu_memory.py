@@ -44,10 +44,18 @@ agent = S.ScaleAC(11, 3, -np.ones(3), np.ones(3), args, torch.device("cpu"), -3.
 rb = S.ReplayBuffer(2000, 11, 3, "cpu")
 for _ in range(1000):
     rb.add(rng.standard_normal(11), rng.uniform(-1, 1, 3), 0.0, rng.standard_normal(11), False)
-S.updates_for_one_env_step(agent, rb, args, 5)  # warm-up: Adam state, first allocations
+steps = [S.make_update_step(agent, rb, args, with_actor=w) for w in (False, True)]
+
+
+def env_step_updates():  # the training loop's Lines 5 and 14: 5 critic updates, the actor with the 5th
+    for n in range(1, 6):
+        steps[n == 5]()
+
+
+env_step_updates()  # warm-up: Adam state, first allocations
 start = faults()
 for _ in range(2):
-    S.updates_for_one_env_step(agent, rb, args, 5)
+    env_step_updates()
 per_update = (faults() - start) / 10
 before = resident_bytes()
 block = torch.ones(64 * 2**20 // 4)  # 64 MB, above every threshold: mapped, and unmapped when freed

@@ -203,10 +203,6 @@ def test_target_indices_are_distinct_and_the_target_uses_them():
 # Update counts (Lines 5 and 14)
 # ------------------------------------------------------------------------------------------
 def test_update_counts_per_env_step(monkeypatch):
-    torch.manual_seed(0)
-    args = tiny_args(replay_ratio=64, batch_size=8, hidden_dim=8)
-    agent = make_agent(args)
-    rb = filled_buffer()
     calls = []
     for name in ["update_critic", "update_actor"]:
         original = getattr(sa.ScaleAC, name)
@@ -216,13 +212,15 @@ def test_update_counts_per_env_step(monkeypatch):
             return _original(self, *a, **k)
 
         monkeypatch.setattr(sa.ScaleAC, name, counted)
-    n_critic, n_actor, _ = sa.updates_for_one_env_step(agent, rb, args, policy_update_interval=20)
-    assert (n_critic, n_actor) == (64, 4)
+    # one learning step of the training loop at N_RR = 64, T_theta = 20 (MuJoCo's)
+    out = sa.train(tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=64, batch_size=8, hidden_dim=8))
+    assert (out["critic_updates"], out["actor_updates"]) == (64, 4)
     assert calls.count("update_critic") == 64 and calls.count("update_actor") == 4
     # the actor follows critic updates 20, 40, 60 and 64
     actor_positions = [calls[:i].count("update_critic") for i, c in enumerate(calls) if c == "update_actor"]
     assert actor_positions == [20, 40, 60, 64]
-    assert sa.updates_for_one_env_step(agent, rb, tiny_args(replay_ratio=3), policy_update_interval=1)[:2] == (3, 3)
+    out = sa.train(tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=3, policy_update_interval=1))
+    assert (out["critic_updates"], out["actor_updates"]) == (3, 3)
 
 
 def test_update_counts_in_a_run():

@@ -581,6 +581,7 @@ def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
 # =============================================================================================
 # Appendix: what the paper does not describe. Environment wrappers, input checks, checkpoint and
 # resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
+# The definitions the scripts share are the same text in each (tests/test_shared_blocks.py).
 # =============================================================================================
 # ---------------------------------------------------------------------------------------------
 # Environments
@@ -955,7 +956,7 @@ def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
         env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
 
 
-def restore_run(checkpoint: dict, agent: SAC, rb: ReplayBuffer, env, measure_rng: torch.Generator) -> dict:
+def restore_run(checkpoint: dict, agent, rb: ReplayBuffer, env, measure_rng: torch.Generator) -> dict:
     """Agent, buffer and generators as the checkpoint left them; returns its counters."""
     load_agent_state(agent, checkpoint["agent"])
     load_buffer_state(rb, checkpoint["buffer"])

@@ -1,0 +1,46 @@
+"""The infrastructure the scripts share is the same text in each (CleanRL keeps its copies in sync by
+hand; here this test does). A definition listed here must be identical, decorators and docstring
+included, in every script named beside it; `diff sac_rr.py scaleac_state.py` then shows what
+ScaleAC adds to SAC and little else."""
+import ast
+import os
+
+import pytest
+
+from conftest import ROOT
+
+STATE = ("sac_rr.py", "scaleac_state.py")
+ALL = STATE + ("scaleac_pixel.py",)
+SHARED = {
+    # the algorithm part: networks, replay, the dormant metric, evaluation
+    **{name: STATE for name in ["xavier_init_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
+                                "evaluate"]},
+    **{name: ALL for name in ["uniform_indices", "dormant_scores", "dormant_ratios"]},
+    # the appendix
+    **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id", "start_run",
+                                "stop_signals", "RunLog", "buffer_state", "load_buffer_state", "generator_state",
+                                "rng_states", "set_rng_states", "restore_run", "Checkpoints", "check_finite",
+                                "CudaGraphed", "keep_freed_cpu_memory"]},
+    **{name: ALL for name in ["seed_everything", "hyperparameter_table", "CheckpointError", "NonFiniteError",
+                              "save_checkpoint", "load_checkpoint", "explicit_flags", "resume_args",
+                              "non_finite_parameters"]},
+}
+
+
+def definitions(script: str) -> dict:
+    """{name: source text} of every top-level function and class of a script."""
+    with open(os.path.join(ROOT, script)) as f:
+        source = f.read()
+    lines = source.split("\n")
+    return {node.name: "\n".join(lines[node.lineno - 1 - len(node.decorator_list):node.end_lineno])
+            for node in ast.parse(source).body if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+
+
+@pytest.mark.parametrize("name", sorted(SHARED))
+def test_shared_definition_is_the_same_text_in_every_script(name):
+    texts = {script: definitions(script).get(name) for script in SHARED[name]}
+    missing = [script for script, text in texts.items() if text is None]
+    assert not missing, f"{name} is missing from {missing}"
+    first, *others = SHARED[name]
+    for script in others:
+        assert texts[script] == texts[first], f"{name} differs between {first} and {script}"

@@ -1,7 +1,7 @@
 # SAC at any replay ratio, with SR-SAC's periodic full reset, and the dormant-neuron metric.
-# Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": the SAC of Sections 2.1 and 3.1 (Eq. 1-2 with
+# Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": the SAC of Sections 2.1 and 3.1 (Eq. (1)-(2) with
 # N = M = 2 critics and the min over both in the actor loss), the dormant neurons of Section 2.4
-# (Definition 1, Eq. 5), the baselines of Section 4 (SAC, SR-SAC). Docs: docs/sac_rr.md.
+# (Definition 1, Eq. (5)), the baselines of Section 4 (SAC, SR-SAC). Docs: docs/sac_rr.md.
 #   SAC:      python sac_rr.py --env-id Hopper-v5
 #   Figure 1: python sac_rr.py --env-id Hopper-v5 --replay-ratio 32 --policy-update-interval 20
 #   SR-SAC:   python sac_rr.py --env-id humanoid-run --replay-ratio 128 --reset-interval 2560000
@@ -83,7 +83,7 @@ class Args:
     dormant_interval: int = 5000
     """env steps between dormant-neuron measurements (0 = off)"""
     dormant_tau: float = 0.01
-    """a neuron is tau-dormant when its normalised score (Eq. 5) is <= tau"""
+    """a neuron is tau-dormant when its normalised score (Eq. (5)) is <= tau"""
     dormant_batch_size: int = 256
     """replay samples scored by the dormant metric (at least 256)"""
     log_interval: int = 100

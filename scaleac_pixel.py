@@ -124,9 +124,9 @@ class Args:
     num_critics: int = 10
     """N: critic heads in the ensemble"""
     num_min_critics: int = 2
-    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. 13)"""
+    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (13))"""
     actor_q: Literal["mean", "min"] = "mean"
-    """how the actor's objective combines the critic heads: their mean (Eq. 15, ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
+    """how the actor's objective combines the critic heads: their mean (Eq. (15), ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
     replay_ratio: float = 8.0
     """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
     policy_update_interval: int = 1
@@ -164,7 +164,7 @@ class Args:
     dormant_interval: int = 5000
     """agent steps between dormant-neuron measurements (0 = off)"""
     dormant_tau: float = 0.01
-    """a neuron (a channel, for convolutions) is tau-dormant when its normalised score (Eq. 5) is <= tau"""
+    """a neuron (a channel, for convolutions) is tau-dormant when its normalised score (Eq. (5)) is <= tau"""
     dormant_batch_size: int = 256
     """replay samples scored by the dormant metric (at least 256)"""
 
@@ -748,7 +748,7 @@ class VisualScaleAC:
             return data["rewards"] + data["discounts"] * next_q
 
     def update_critic(self, h, next_h, data, members=None, noise=None) -> dict:
-        """Lines 8-11: every head regresses onto the same y (Eq. 14); encoder trained by this loss."""
+        """Lines 8-11: every head regresses onto the same y (Eq. (14)); encoder trained by this loss."""
         if members is None:
             members = sample_target_indices(self.args.num_critics, self.args.num_min_critics, self.device)
         target = self.critic_target_value(next_h, data, members, noise)

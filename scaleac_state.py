@@ -1,7 +1,7 @@
 # ScaleAC for state vectors (Algorithm 1 of the paper): REDQ + Shrink & Perturb + random amplitude scaling.
 # Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 1 (`# Line k` marks its lines),
-# REDQ's target and losses (Eq. 9-11), Shrink & Perturb (Eq. 6-7), random amplitude scaling (Eq. 8),
-# dormant neurons (Definition 1, Eq. 5). Docs: docs/scaleac_state.md (Algorithm 1 line by line).
+# REDQ's target and losses (Eq. (9)-(11)), Shrink & Perturb (Eq. (6)-(7)), random amplitude scaling (Eq. (8)),
+# dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_state.md (Algorithm 1 line by line).
 #   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64
 #   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --policy-update-interval 20 --no-shrink-perturb --no-amplitude-scaling
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
@@ -48,7 +48,7 @@ class Args:
     num_critics: int = 10
     """N: critics in the ensemble"""
     num_min_critics: int = 2
-    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. 9)"""
+    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (9))"""
     amplitude_scaling: bool = True
     """random amplitude scaling of s and s' in every sampled minibatch (Line 7)"""
     ras_low: float = 0.8
@@ -101,7 +101,7 @@ class Args:
     dormant_interval: int = 5000
     """env steps between dormant-neuron measurements (0 = off)"""
     dormant_tau: float = 0.01
-    """a neuron is tau-dormant when its normalised score (Eq. 5) is <= tau"""
+    """a neuron is tau-dormant when its normalised score (Eq. (5)) is <= tau"""
     dormant_batch_size: int = 256
     """replay samples scored by the dormant metric (at least 256)"""
     log_interval: int = 100
@@ -425,7 +425,7 @@ class ScaleAC:
             return data["rewards"] + self.args.gamma * (1.0 - data["terminations"]) * soft_value
 
     def update_critic(self, data: dict, members=None, noise=None) -> dict:
-        """Lines 8-11: every critic regresses onto the same y (Eq. 10), all N in one backward pass."""
+        """Lines 8-11: every critic regresses onto the same y (Eq. (10)), all N in one backward pass."""
         if members is None:
             members = sample_target_indices(self.args.num_critics, self.args.num_min_critics, self.device)
         target = self.critic_target(data, members, noise)

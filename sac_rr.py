@@ -491,6 +491,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     checkpoints = Checkpoints(args, run_dir, global_step)
 
     def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
             global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, num_resets=len(reset_steps),
             updates_since_reset=updates_since_reset, reset_at_updates=reset_at_updates, reset_steps=reset_steps,

@@ -520,6 +520,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     checkpoints = Checkpoints(args, run_dir, global_step)
 
     def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
             global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,

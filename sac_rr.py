@@ -527,7 +527,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 updates_since_reset += args.replay_ratio
                 check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
                 if global_step % args.log_interval == 0:
-                    log.losses(stats, agent.alpha.item(), global_step, gradient_updates=num_updates,
+                    log.losses({**stats, "alpha": agent.alpha}, global_step, gradient_updates=num_updates,
                                actor_updates=actor_updates)
 
             # measurements see the agent as trained up to this step: before a reset that falls on it
@@ -838,10 +838,11 @@ class RunLog:
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
 
-    def losses(self, stats: dict, alpha: float, step: int, **counts) -> None:
+    def losses(self, stats: dict, step: int, **counts) -> None:
+        """The last update's losses as losses/*, SPS and the given counts as charts/*."""
         self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
         sps = int((step - self.sps_origin[1]) / max(time.time() - self.sps_origin[0], 1e-9))
-        self.scalars({"losses/alpha": alpha, "charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
+        self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
         self.postfix["SPS"] = sps
         self.progress.set_postfix(self.postfix, refresh=False)
 
@@ -957,7 +958,7 @@ def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
         env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
 
 
-def restore_run(checkpoint: dict, agent, rb: ReplayBuffer, env, measure_rng: torch.Generator) -> dict:
+def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
     """Agent, buffer and generators as the checkpoint left them; returns its counters."""
     load_agent_state(agent, checkpoint["agent"])
     load_buffer_state(rb, checkpoint["buffer"])
@@ -976,14 +977,14 @@ class Checkpoints:
     def due(self, global_step: int, episode_done: bool) -> bool:
         return bool(self.args.checkpoint_interval) and episode_done and global_step >= self.next
 
-    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict) -> None:
+    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
         params = non_finite_parameters(agent.param_groups())
         if params:  # a checkpoint is never written over the last good one with broken parameters
             raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
                          "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
-                         "run": counters}, self.path)
+                         "run": counters, **extra}, self.path)
         if self.args.checkpoint_interval and counters["global_step"] >= self.next:
             self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
 

@@ -1,8 +1,12 @@
 # Visual ScaleAC (Algorithm 2 of the paper): DrQ-v2 + REDQ in-target minimisation + Shrink & Perturb.
-# Docs: docs/scaleac_pixel.md (Algorithm 2 line by line). Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio".
+# Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 2 (`# Line k` marks its lines), the
+# target and losses of Eq. (13)-(15), Shrink & Perturb (Eq. (6)-(7)) on encoder, actor and critic, random
+# shift, dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_pixel.md (Algorithm 2 line by line).
 #   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
 #   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb --actor-q min
 #   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --actor-q min --adaptive-rr
+# The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
+# checks, checkpoints, speed plumbing) is in the appendix at the end of the file.
 import contextlib
 import ctypes
 import functools
@@ -28,7 +32,6 @@ import tyro  # noqa: E402
 
 SCRIPT = "scaleac_pixel"  # checkpoints name the script that wrote them
 FRAME_SIZE = 84  # DrQ-v2 renders 84x84 RGB
-NONFINITE_QUANTITIES = ("losses/qf_loss", "losses/q_values", "losses/actor_loss")
 RENDER_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL, the default) or libosmesa6 with MUJOCO_GL=osmesa"
 MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
 # DrQ-v2's difficulty classes (cfgs/task/{easy,medium,hard}.yaml): humanoid is hard, these are easy, the rest medium
@@ -47,54 +50,42 @@ DRQV2_TASK_OVERRIDES = {
 
 @dataclass
 class Args:
-    exp_name: str = "scaleac_pixel"
-    """the name of this experiment (part of the run name)"""
-    run_name: Optional[str] = None
-    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
-    seed: int = 1
-    """seed of the experiment (Python, NumPy, torch and the environments)"""
-    torch_deterministic: bool = True
-    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
-    cuda: bool = True
-    """use CUDA when it is available"""
-    num_threads: int = 0
-    """torch CPU threads (0 = torch's default)"""
-    track: bool = False
-    """log to Weights & Biases (needs the `track` extra)"""
-    wandb_project_name: str = "scaleac-clean"
-    """the Weights & Biases project"""
-    wandb_entity: Optional[str] = None
-    """the Weights & Biases entity (team)"""
-    capture_video: bool = False
-    """record the first episode of each evaluation to `videos/{run_name}`"""
-    progress_bar: bool = True
-    """show a progress bar (only when stdout is a terminal)"""
-    log_interval: int = 100
-    """env steps between two logs of losses and SPS"""
-    compile: bool = False
-    """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
-    cudagraphs: bool = False
-    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
-    checkpoint_interval: int = 10_000
-    """agent steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
-    resume: Optional[str] = None
-    """continue the run of this checkpoint (a checkpoint file or its run directory)"""
-    save_model: bool = False
-    """at the end, also save encoder, actor and critic alone to `runs/{run_name}/{exp_name}.model`"""
+    """Visual ScaleAC (Algorithm 2) on DrQ-v2, DrQ-v2 itself and Adaptive RR (docs/scaleac_pixel.md)."""
 
-    # Environment (DeepMind Control Suite from pixels, as DrQ-v2)
+    # Algorithm 2 (what ScaleAC adds to DrQ-v2)
     env_id: str = "hopper-hop"
     """a DeepMind Control task as domain-task (hopper-hop, walker-stand, reacher-hard, ...)"""
     total_timesteps: int = 250_000
     """total environment (agent) steps; frames = steps x action repeat (250k steps = 500k frames)"""
+    replay_ratio: float = 8.0
+    """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
+    policy_update_interval: int = 1
+    """T_theta: actor update on every T_theta-th update and the last of each step (Appendix C: 1)"""
+    num_critics: int = 10
+    """N: critic heads in the ensemble"""
+    num_min_critics: int = 2
+    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (13))"""
+    actor_q: Literal["mean", "min"] = "mean"
+    """how the actor's objective combines the critic heads: their mean (Eq. (15), ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
+    augmentation: bool = True
+    """random shift (+-4 pixels, bilinear) of obs and next obs in every minibatch (Line 7)"""
+    shrink_perturb: bool = True
+    """periodic Shrink & Perturb of encoder, actor and critic towards their initial parameters (Lines 18-19)"""
+    shrink_perturb_interval: int = 2000
+    """T_R: agent steps between two Shrink & Perturb events (fires when t mod T_R = 0)"""
+    shrink_perturb_alpha: float = 0.8
+    """alpha: share of the current parameters kept (0 = full reset, 1 = no change)"""
+    shrink_perturb_networks: str = "encoder+critic+actor"
+    """networks that Shrink & Perturb touches (any of encoder, critic, actor joined by +; Appendix C: all three)"""
+    shrink_perturb_targets: Literal["shrink", "keep"] = "shrink"
+    """target critic at an S&P event: the same interpolation towards its initial value, or untouched"""
+    shrink_perturb_optimizer: Literal["keep", "reset"] = "keep"
+    """Adam moments of the networks S&P touches: kept or zeroed"""
+    # DrQ-v2 (Yarats et al. 2022; its official code)
     action_repeat: int = 2
     """frames per agent step (the action is repeated, the rewards summed)"""
     frame_stack: int = 3
     """consecutive RGB frames stacked as the observation (9 channels)"""
-    max_episode_steps: Optional[int] = None
-    """override the task's time limit, in agent steps (None = its own: 1000 frames)"""
-
-    # DrQ-v2 (Yarats et al. 2022; its official code)
     buffer_size: Optional[int] = None
     """replay capacity (transitions); storage grows as it fills, up to this (None = DrQ-v2's: 1e6, 1e5 on quadruped-run)"""
     batch_size: Optional[int] = None
@@ -117,33 +108,6 @@ class Args:
     """agent steps over which the exploration std falls linearly from 1.0 to 0.1 (None = DrQ-v2's: 100k easy, 500k medium, 2M humanoid)"""
     std_clip: float = 0.3
     """clip of the policy noise in the target and the actor loss"""
-    augmentation: bool = True
-    """random shift (+-4 pixels, bilinear) of obs and next obs in every minibatch (Line 7)"""
-
-    # What ScaleAC adds (Algorithm 2)
-    num_critics: int = 10
-    """N: critic heads in the ensemble"""
-    num_min_critics: int = 2
-    """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (13))"""
-    actor_q: Literal["mean", "min"] = "mean"
-    """how the actor's objective combines the critic heads: their mean (Eq. (15), ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
-    replay_ratio: float = 8.0
-    """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
-    policy_update_interval: int = 1
-    """T_theta: actor update on every T_theta-th update and the last of each step (Appendix C: 1)"""
-    shrink_perturb: bool = True
-    """periodic Shrink & Perturb of encoder, actor and critic towards their initial parameters (Lines 18-19)"""
-    shrink_perturb_interval: int = 2000
-    """T_R: agent steps between two Shrink & Perturb events (fires when t mod T_R = 0)"""
-    shrink_perturb_alpha: float = 0.8
-    """alpha: share of the current parameters kept (0 = full reset, 1 = no change)"""
-    shrink_perturb_networks: str = "encoder+critic+actor"
-    """networks that Shrink & Perturb touches (any of encoder, critic, actor joined by +; Appendix C: all three)"""
-    shrink_perturb_targets: Literal["shrink", "keep"] = "shrink"
-    """target critic at an S&P event: the same interpolation towards its initial value, or untouched"""
-    shrink_perturb_optimizer: Literal["keep", "reset"] = "keep"
-    """Adam moments of the networks S&P touches: kept or zeroed"""
-
     # Adaptive RR (Ma et al. 2024), a baseline
     adaptive_rr: bool = False
     """Adaptive RR: start at --adaptive-rr-low, switch once to --adaptive-rr-high when the critic's FAU has settled"""
@@ -156,7 +120,7 @@ class Args:
     adaptive_rr_fau_gap: float = 0.001
     """switch when the critic's mean FAU moved by at most this since the previous check"""
 
-    # Evaluation and diagnostics
+    # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
     """agent steps between evaluations (10k frames; 0 = off)"""
     eval_episodes: int = 10
@@ -167,93 +131,49 @@ class Args:
     """a neuron (a channel, for convolutions) is tau-dormant when its normalised score (Eq. (5)) is <= tau"""
     dormant_batch_size: int = 256
     """replay samples scored by the dormant metric (at least 256)"""
+    log_interval: int = 100
+    """env steps between two logs of losses and SPS"""
+    exp_name: str = "scaleac_pixel"
+    """the name of this experiment (part of the run name)"""
+    run_name: Optional[str] = None
+    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
+    track: bool = False
+    """log to Weights & Biases (needs the `track` extra)"""
+    wandb_project_name: str = "scaleac-clean"
+    """the Weights & Biases project"""
+    wandb_entity: Optional[str] = None
+    """the Weights & Biases entity (team)"""
+    capture_video: bool = False
+    """record the first episode of each evaluation to `videos/{run_name}`"""
+    progress_bar: bool = True
+    """show a progress bar (only when stdout is a terminal)"""
+
+    # Run infrastructure
+    seed: int = 1
+    """seed of the experiment (Python, NumPy, torch and the environments)"""
+    torch_deterministic: bool = True
+    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
+    cuda: bool = True
+    """use CUDA when it is available"""
+    num_threads: int = 0
+    """torch CPU threads (0 = torch's default)"""
+    max_episode_steps: Optional[int] = None
+    """override the task's time limit, in agent steps (None = its own: 1000 frames)"""
+    checkpoint_interval: int = 10_000
+    """agent steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
+    resume: Optional[str] = None
+    """continue the run of this checkpoint (a checkpoint file or its run directory)"""
+    save_model: bool = False
+    """at the end, also save encoder, actor and critic alone to `runs/{run_name}/{exp_name}.model`"""
+    compile: bool = False
+    """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
+    cudagraphs: bool = False
+    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
 
 
 # ---------------------------------------------------------------------------------------------
-# Input checks: one line naming the flag, before any rendering starts
+# Task defaults: DrQ-v2's per-task configuration
 # ---------------------------------------------------------------------------------------------
-def rendering_error(error: Exception) -> RuntimeError:
-    first_line = (str(error).strip().splitlines() or [""])[0]
-    return RuntimeError(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                        f"({type(error).__name__}: {first_line}); install {RENDER_PACKAGES}")
-
-
-def import_suite():
-    """dm_control's suite; it loads the OpenGL backend on import, so a broken one fails here."""
-    try:
-        from dm_control import suite
-    except (ImportError, RuntimeError, AttributeError, OSError) as error:
-        raise rendering_error(error) from None
-    return suite
-
-
-def dmc_task(env_id: str) -> Optional[tuple]:
-    """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
-    if "-" not in env_id:
-        return None
-    suite = import_suite()
-    domain, task = env_id.split("-", 1)
-    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
-
-
-def validate_args(args: Args) -> None:
-    """Raise ValueError with a one-line message naming the offending flag."""
-
-    def require(ok: bool, flag: str, allowed: str, value) -> None:
-        if not ok:
-            raise ValueError(f"{flag} must be {allowed} (got {value!r})")
-
-    if dmc_task(args.env_id) is None:
-        raise ValueError(f"--env-id {args.env_id!r} is not a DeepMind Control task: pixels need a DMC task as "
-                         "domain-task, such as hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk")
-    require(args.replay_ratio > 0, "--replay-ratio", "> 0 (fractions allowed: 0.5 = one update every 2 steps)",
-            args.replay_ratio)
-    require(args.frame_stack >= 1, "--frame-stack", "an integer >= 1", args.frame_stack)
-    require(args.action_repeat >= 1, "--action-repeat", "an integer >= 1", args.action_repeat)
-    require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
-    require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
-            f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
-    require(0.0 <= args.shrink_perturb_alpha <= 1.0, "--shrink-perturb-alpha", "in [0, 1]", args.shrink_perturb_alpha)
-    require(args.shrink_perturb_interval >= 1, "--shrink-perturb-interval", "an integer >= 1 (agent steps)",
-            args.shrink_perturb_interval)
-    networks = set(args.shrink_perturb_networks.split("+"))
-    require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
-            "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
-    require(args.policy_update_interval >= 1, "--policy-update-interval", "an integer >= 1",
-            args.policy_update_interval)
-    require(args.n_step is None or args.n_step >= 1, "--n-step", "an integer >= 1 or None (task default)", args.n_step)
-    require(args.adaptive_rr_low > 0 and args.adaptive_rr_high > 0, "--adaptive-rr-low/--adaptive-rr-high", "> 0",
-            (args.adaptive_rr_low, args.adaptive_rr_high))
-    require(args.adaptive_rr_check_episodes >= 1, "--adaptive-rr-check-episodes", "an integer >= 1",
-            args.adaptive_rr_check_episodes)
-    require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
-    require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
-    require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
-    require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
-    require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
-    require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
-    require(args.learning_starts >= 0, "--learning-starts", "an integer >= 0", args.learning_starts)
-    require(args.batch_size is None or args.batch_size >= 1, "--batch-size", "an integer >= 1 or None (task default)",
-            args.batch_size)
-    require(args.buffer_size is None or args.buffer_size >= 2, "--buffer-size", "an integer >= 2 or None (task default)",
-            args.buffer_size)
-    require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
-    require(0.0 <= args.tau <= 1.0, "--tau", "in [0, 1]", args.tau)
-    require(args.lr is None or args.lr > 0, "--lr", "> 0 or None", args.lr)
-    require(args.feature_dim is None or args.feature_dim >= 1, "--feature-dim", "an integer >= 1 or None",
-            args.feature_dim)
-    require(args.log_interval >= 1, "--log-interval", "an integer >= 1", args.log_interval)
-    require(args.max_episode_steps is None or args.max_episode_steps >= 1, "--max-episode-steps",
-            "an integer >= 1 or None", args.max_episode_steps)
-    require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
-    require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
-    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
-                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
-            args.run_name)
-    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
-            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-
-
 def task_defaults(args: Args) -> dict:
     """DrQ-v2's per-task settings, resolved from the env id (explicit flags win)."""
     domain = args.env_id.split("-", 1)[0]
@@ -267,91 +187,6 @@ def task_defaults(args: Args) -> dict:
             "batch_size": args.batch_size or task["batch_size"],
             "buffer_size": args.buffer_size or task["buffer_size"],
             "camera_id": 2 if domain == "quadruped" else 0}
-
-
-# ---------------------------------------------------------------------------------------------
-# Environment: DMC rendered to 84x84 RGB frames, action repeat; frames are stacked by the caller
-# ---------------------------------------------------------------------------------------------
-class PixelDMCEnv(gym.Env):
-    """A DeepMind Control task seen through its camera. Each step repeats the action
-    `action_repeat` times (rewards summed, stopping at the episode's end) and returns one uint8
-    frame [3, 84, 84]. Actions in [-1, 1], rescaled to the task's bounds. A time-limit end
-    (discount 1) is a truncation; an end with discount 0 is a termination."""
-
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
-
-    def __init__(self, domain: str, task: str, seed: int, action_repeat: int, camera_id: int,
-                 max_episode_steps: Optional[int] = None, size: int = FRAME_SIZE):
-        suite = import_suite()
-        task_kwargs = {"random": seed}
-        self._env = suite.load(domain, task, task_kwargs=task_kwargs)
-        if max_episode_steps is not None:  # the limit counts agent steps: action_repeat control steps each
-            self._env = suite.load(domain, task, task_kwargs={
-                **task_kwargs, "time_limit": max_episode_steps * action_repeat * self._env.control_timestep()})
-        self.action_repeat, self.camera_id, self.size = action_repeat, camera_id, size
-        self.render_mode = "rgb_array"
-        self.observation_space = gym.spaces.Box(0, 255, (3, size, size), np.uint8)
-        act = self._env.action_spec()
-        self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, act.shape, np.float32)
-
-    def render(self) -> np.ndarray:
-        return self._env.physics.render(height=self.size, width=self.size, camera_id=self.camera_id)
-
-    def _frame(self) -> np.ndarray:
-        return np.ascontiguousarray(self.render().transpose(2, 0, 1))  # HWC -> CHW
-
-    def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._env.task.random.seed(seed)
-        self._env.reset()
-        return self._frame(), {}
-
-    def step(self, action):
-        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
-        reward, terminated, truncated = 0.0, False, False
-        for _ in range(self.action_repeat):
-            time_step = self._env.step(action)
-            reward += float(time_step.reward or 0.0)
-            if time_step.last():
-                terminated = time_step.discount == 0.0
-                truncated = not terminated
-                break
-        return self._frame(), reward, terminated, truncated, {}
-
-
-def make_env(args: Args, seed: int) -> PixelDMCEnv:
-    """The env, with one test render: no working OpenGL is one clear error, not MuJoCo's crash."""
-    domain, task = dmc_task(args.env_id)
-    try:
-        env = PixelDMCEnv(domain, task, seed, args.action_repeat, task_defaults(args)["camera_id"],
-                          args.max_episode_steps)
-        env.reset(seed=seed)
-    except Exception as error:  # ImportError / RuntimeError / GL errors, depending on the backend
-        raise rendering_error(error) from None
-    env.action_space.seed(seed)
-    return env
-
-
-class FrameStack:
-    """The last `k` frames as one [3k, 84, 84] observation; at an episode's start the first frame
-    fills the stack (DrQ-v2's frame stacking)."""
-
-    def __init__(self, k: int):
-        self.frames = deque(maxlen=k)
-
-    def reset(self, frame: np.ndarray) -> np.ndarray:
-        self.frames.extend([frame] * self.frames.maxlen)
-        return self.observation()
-
-    def step(self, frame: np.ndarray) -> np.ndarray:
-        self.frames.append(frame)
-        return self.observation()
-
-    def observation(self) -> np.ndarray:
-        return np.concatenate(list(self.frames), axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -543,27 +378,6 @@ class FrameReplayBuffer:
             setattr(self, key, tensor)
         self.capacity = capacity
 
-    FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions")
-
-    def state_dict(self) -> dict:
-        """The filled part only."""
-        return {"ptr": self.ptr, "size": self.size, "capacity": self.capacity,
-                **{k: getattr(self, k)[: self.size].clone() for k in self.FIELDS}}
-
-    def load_state_dict(self, state: dict) -> None:
-        size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in self.FIELDS}
-        wrapped = size == state["capacity"] and ptr % state["capacity"] != 0
-        if wrapped and state["capacity"] != self.max_capacity:  # may grow now: lay the ring out oldest first
-            order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])[-self.max_capacity:]
-            data = {k: v[order] for k, v in data.items()}
-            size = ptr = len(order)
-        self.size = 0
-        self._allocate(max(min(size, self.max_capacity), self.capacity) if wrapped else state["capacity"])
-        for k in self.FIELDS:
-            getattr(self, k)[:size] = data[k]
-        self.ptr, self.size = ptr, size
-        self.size_tensor.fill_(self.size)
-
     def bytes_per_slot(self) -> int:
         return sum(getattr(self, k)[0].numel() * getattr(self, k).element_size() for k in
                    ["frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions"])
@@ -707,8 +521,6 @@ class VisualScaleAC:
         self.std = torch.ones((), device=device)
         self.fau_sum = torch.zeros((), device=device)  # Adaptive RR: critic FAU summed over updates
         self.fau_count = 0
-        # set on the device when a loss or Q value is not finite (read once per step, see guard_finite)
-        self.nonfinite = torch.zeros(len(NONFINITE_QUANTITIES), dtype=torch.bool, device=device)
 
     def optimizers(self) -> dict:
         return {"encoder": self.encoder_optimizer, "critic": self.critic_optimizer, "actor": self.actor_optimizer}
@@ -716,25 +528,6 @@ class VisualScaleAC:
     def param_groups(self) -> dict:
         return {**{name: list(m.parameters()) for name, m in self.networks().items()},
                 "critic_target": list(self.critic_target.parameters())}
-
-    def state_dict(self) -> dict:
-        return {**{name: m.state_dict() for name, m in self.networks().items()},
-                "critic_target": self.critic_target.state_dict(),
-                **{f"{name}_optimizer": opt.state_dict() for name, opt in self.optimizers().items()},
-                "initial_params": self.initial_params, "fau_sum": self.fau_sum.clone(), "fau_count": self.fau_count}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name, module in self.networks().items():
-            module.load_state_dict(state[name])
-        self.critic_target.load_state_dict(state["critic_target"])
-        for name, opt in self.optimizers().items():
-            opt.load_state_dict(state[f"{name}_optimizer"])
-        with torch.no_grad():
-            for name, tensors in state["initial_params"].items():
-                for mine, stored in zip(self.initial_params[name], tensors):
-                    mine.copy_(stored)
-            self.fau_sum.copy_(state["fau_sum"])
-        self.fau_count = state["fau_count"]
 
     def networks(self) -> dict:
         return {"encoder": self.encoder, "critic": self.critic, "actor": self.actor}
@@ -760,8 +553,6 @@ class VisualScaleAC:
         qf_loss.backward()
         self.critic_optimizer.step()
         self.encoder_optimizer.step()
-        self.nonfinite[0] |= ~torch.isfinite(qf_loss.detach())
-        self.nonfinite[1] |= ~torch.isfinite(q_values.detach()).all()
         stats = {"qf_loss": qf_loss.detach() / self.args.num_critics, "q_values": q_values.detach().mean(),
                  "q_ensemble_std": q_values.detach().std(dim=0).mean() if self.args.num_critics > 1 else
                  torch.zeros((), device=self.device)}
@@ -786,7 +577,6 @@ class VisualScaleAC:
         actor_loss.backward()
         self.actor_optimizer.step()
         self.critic.requires_grad_(True)
-        self.nonfinite[2] |= ~torch.isfinite(actor_loss.detach())
         return {"actor_loss": actor_loss.detach()}
 
     def shrink_perturb(self, networks: str) -> None:
@@ -819,6 +609,743 @@ class VisualScaleAC:
         return out
 
 
+# ---------------------------------------------------------------------------------------------
+# The replay ratio of each step: fractional ratios and Adaptive RR
+# ---------------------------------------------------------------------------------------------
+class UpdateSchedule:
+    """How many updates each agent step makes. A fractional replay ratio accumulates: 0.5 gives
+    one update every second step. Adaptive RR (Ma et al. 2024) switches once from the low to
+    the high ratio: every `check_episodes` episodes it compares the critic's mean FAU over the
+    episode that ends at the check with the previous check's value (at the first check: the FAU
+    of the first update) and switches when they differ by at most `fau_gap`."""
+
+    def __init__(self, args: Args):
+        self.args = args
+        self.replay_ratio = args.adaptive_rr_low if args.adaptive_rr else args.replay_ratio
+        self.credit = 0.0
+        self.last_fau: Optional[float] = None
+        self.switched_at: Optional[int] = None
+
+    def updates_this_step(self) -> int:
+        self.credit += self.replay_ratio
+        n = int(self.credit + 1e-9)  # 1e-9: 0.1 + 0.2 + ... sums must not lose an update to rounding
+        self.credit -= n
+        return n
+
+    def record_initial_fau(self, agent: VisualScaleAC) -> None:
+        """The FAU of the first update(s): what the first check compares with."""
+        if self.args.adaptive_rr and self.last_fau is None and agent.fau_count > 0:
+            self.last_fau = agent.fau_sum.item() / agent.fau_count
+
+    def on_episode_end(self, episode: int, agent: VisualScaleAC, global_step: int) -> None:
+        if not self.args.adaptive_rr or self.switched_at is not None:
+            return
+        check = self.args.adaptive_rr_check_episodes
+        if episode % check == 0 and agent.fau_count > 0 and self.last_fau is not None:
+            fau = agent.fau_sum.item() / agent.fau_count  # mean over the episode before the check
+            if abs(fau - self.last_fau) <= self.args.adaptive_rr_fau_gap:
+                self.replay_ratio, self.switched_at = self.args.adaptive_rr_high, global_step
+            self.last_fau = fau
+        if episode % check == 0 or (episode + 1) % check == 0:  # the next window starts now
+            agent.fau_sum.zero_()
+            agent.fau_count = 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Training: Algorithm 2
+# ---------------------------------------------------------------------------------------------
+def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
+    """Runs (or resumes) one training run (Algorithm 2). Returns the agent, buffer and counters
+    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
+    args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
+    resolved = task_defaults(args)
+    env, eval_env = make_env(args, args.seed), make_env(args, args.seed + 10_000)
+    act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
+    agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)  # Line 1
+    # one slot per frame: T steps of an episode take T + 1 slots
+    rb = FrameReplayBuffer(min(resolved["buffer_size"], 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
+                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)
+    schedule = UpdateSchedule(args)
+    # measurements draw their replay samples from their own generator: measuring never changes the run
+    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
+    counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
+    if checkpoint:
+        load_schedule_state(schedule, checkpoint["schedule"])
+    global_step, episode = counters.get("global_step", 0), counters.get("episode", 0)
+    num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
+    shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
+    critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
+    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
+    checkpoints = Checkpoints(args, run_dir, global_step)
+
+    def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
+        checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
+            global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, episode=episode,
+            shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
+            needs_reset=True), schedule=schedule_state(schedule))
+
+    stack, stats = FrameStack(args.frame_stack), {}
+    with log, stop_signals() as stop:
+        needs_reset = True
+        for global_step in range(global_step + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
+            if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
+                frame, _ = env.reset(seed=args.seed if global_step == 1 else None)
+                obs = stack.reset(frame)
+                rb.add_first(frame)
+                episodic_return, episodic_length, needs_reset = 0.0, 0, False
+            frames_done = global_step * args.action_repeat
+            agent.std.fill_(std_schedule(global_step, resolved["std_schedule_steps"]))
+            # Line 3: a_t = mu(s_t) + noise of the scheduled std (uniform random during the seed frames)
+            if global_step <= args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    obs_t = torch.as_tensor(obs, device=device).unsqueeze(0).float()
+                    action = sample_action(agent.actor(agent.encoder(obs_t)), agent.std, None)[0].cpu().numpy()
+            frame, reward, terminated, truncated, _ = env.step(action)
+            episodic_return, episodic_length = episodic_return + reward, episodic_length + 1
+            rb.add(action, reward, terminated, truncated, frame)  # Line 4: the new frame, stored once
+            obs, needs_reset = stack.step(frame), terminated or truncated
+            if needs_reset:
+                episode += 1
+                log.episode(episodic_return, episodic_length, global_step)
+                log.scalars({"charts/episodic_return_by_frame": episodic_return}, frames_done)
+                schedule.on_episode_end(episode, agent, global_step)  # Adaptive RR's check
+                if schedule.switched_at == global_step:
+                    log.scalars({"charts/adaptive_rr_switch_step": global_step,
+                                 "charts/adaptive_rr_switch_frame": frames_done}, global_step)
+
+            if global_step > args.learning_starts:
+                log.start_clock(global_step)
+                n_updates = schedule.updates_this_step()  # N_RR this step: a fraction accumulates over steps
+                with updates_on_the_heap(device):  # appendix: CPU allocator
+                    for n_rr in range(1, n_updates + 1):  # Line 5
+                        if n_rr % args.policy_update_interval == 0 or n_rr == n_updates:  # Line 14
+                            stats = critic_and_actor_step()  # Lines 6-12, then Line 15
+                            actor_updates += 1
+                        else:
+                            stats = critic_step()  # Lines 6-12
+                num_updates += n_updates
+                agent.fau_count += n_updates if args.adaptive_rr else 0
+                schedule.record_initial_fau(agent)
+                check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
+                if global_step % args.log_interval == 0:
+                    log.losses(stats, global_step, frames=frames_done, gradient_updates=num_updates,
+                               actor_updates=actor_updates, replay_ratio=schedule.replay_ratio,
+                               exploration_std=agent.std)
+
+            # measurements see the agent as trained up to step t: before an S&P that falls on it
+            measurable = args.dormant_interval and rb.valid.any()
+            if measurable and global_step % args.dormant_interval == 0:
+                log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+            if args.eval_interval and global_step % args.eval_interval == 0:
+                video = video_path(args, run_dir, global_step)
+                last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, video),
+                                           global_step)
+                log.scalars({"eval/episodic_return_by_frame": last_eval}, frames_done)
+
+            # Lines 18-19: Shrink & Perturb every T_R agent steps
+            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
+                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
+                if data is not None:
+                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_shrink_perturb")
+                agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
+                if data is not None:  # the same samples: the drop S&P causes
+                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
+                shrink_perturb_steps.append(global_step)
+                log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
+            log.step()
+
+            if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
+                save(mid_episode=False)
+            if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
+                save(mid_episode=not needs_reset)
+                raise KeyboardInterrupt(stop[0])
+        save(mid_episode=not needs_reset)  # the end of a run is always kept
+        if args.save_model:
+            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
+    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
+            "shrink_perturb_steps": shrink_perturb_steps, "adaptive_rr_switch": schedule.switched_at,
+            "resolved": resolved, "run_dir": run_dir, "last_eval": last_eval, "checkpoint_path": checkpoints.path,
+            "schedule": schedule}
+
+
+def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, video_path: Optional[str] = None) -> list:
+    """Returns of `eval_episodes` episodes with the noiseless action mu(s)."""
+    returns, frames = [], []
+    for episode in range(args.eval_episodes):
+        stack = FrameStack(args.frame_stack)
+        frame, _ = env.reset(seed=seed + episode)
+        obs, done, episodic_return = stack.reset(frame), False, 0.0
+        while not done:
+            with torch.no_grad():
+                obs_t = torch.as_tensor(obs, device=agent.device).unsqueeze(0).float()
+                action = agent.actor(agent.encoder(obs_t))[0].cpu().numpy()
+            frame, reward, terminated, truncated, _ = env.step(action)
+            if video_path is not None and episode == 0:
+                frames.append(frame.transpose(1, 2, 0))
+            obs, episodic_return, done = stack.step(frame), episodic_return + reward, terminated or truncated
+        returns.append(episodic_return)
+    if frames:
+        from moviepy import ImageSequenceClip
+
+        ImageSequenceClip(frames, fps=env.metadata["render_fps"]).write_videofile(video_path, logger=None)
+    return returns
+
+
+# =============================================================================================
+# Appendix: what the paper does not describe. Environment wrappers, input checks, checkpoint and
+# resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
+# The definitions the scripts share are the same text in each (tests/test_shared_blocks.py).
+# =============================================================================================
+# ---------------------------------------------------------------------------------------------
+# Environment: DMC rendered to 84x84 RGB frames, action repeat; frames are stacked by the caller
+# ---------------------------------------------------------------------------------------------
+class PixelDMCEnv(gym.Env):
+    """A DeepMind Control task seen through its camera. Each step repeats the action
+    `action_repeat` times (rewards summed, stopping at the episode's end) and returns one uint8
+    frame [3, 84, 84]. Actions in [-1, 1], rescaled to the task's bounds. A time-limit end
+    (discount 1) is a truncation; an end with discount 0 is a termination."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
+
+    def __init__(self, domain: str, task: str, seed: int, action_repeat: int, camera_id: int,
+                 max_episode_steps: Optional[int] = None, size: int = FRAME_SIZE):
+        suite = import_suite()
+        task_kwargs = {"random": seed}
+        self._env = suite.load(domain, task, task_kwargs=task_kwargs)
+        if max_episode_steps is not None:  # the limit counts agent steps: action_repeat control steps each
+            self._env = suite.load(domain, task, task_kwargs={
+                **task_kwargs, "time_limit": max_episode_steps * action_repeat * self._env.control_timestep()})
+        self.action_repeat, self.camera_id, self.size = action_repeat, camera_id, size
+        self.render_mode = "rgb_array"
+        self.observation_space = gym.spaces.Box(0, 255, (3, size, size), np.uint8)
+        act = self._env.action_spec()
+        self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, act.shape, np.float32)
+
+    def render(self) -> np.ndarray:
+        return self._env.physics.render(height=self.size, width=self.size, camera_id=self.camera_id)
+
+    def _frame(self) -> np.ndarray:
+        return np.ascontiguousarray(self.render().transpose(2, 0, 1))  # HWC -> CHW
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._env.task.random.seed(seed)
+        self._env.reset()
+        return self._frame(), {}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
+        reward, terminated, truncated = 0.0, False, False
+        for _ in range(self.action_repeat):
+            time_step = self._env.step(action)
+            reward += float(time_step.reward or 0.0)
+            if time_step.last():
+                terminated = time_step.discount == 0.0
+                truncated = not terminated
+                break
+        return self._frame(), reward, terminated, truncated, {}
+
+
+def make_env(args: Args, seed: int) -> PixelDMCEnv:
+    """The env, with one test render: no working OpenGL is one clear error, not MuJoCo's crash."""
+    domain, task = dmc_task(args.env_id)
+    try:
+        env = PixelDMCEnv(domain, task, seed, args.action_repeat, task_defaults(args)["camera_id"],
+                          args.max_episode_steps)
+        env.reset(seed=seed)
+    except Exception as error:  # ImportError / RuntimeError / GL errors, depending on the backend
+        raise rendering_error(error) from None
+    env.action_space.seed(seed)
+    return env
+
+
+class FrameStack:
+    """The last `k` frames as one [3k, 84, 84] observation; at an episode's start the first frame
+    fills the stack (DrQ-v2's frame stacking)."""
+
+    def __init__(self, k: int):
+        self.frames = deque(maxlen=k)
+
+    def reset(self, frame: np.ndarray) -> np.ndarray:
+        self.frames.extend([frame] * self.frames.maxlen)
+        return self.observation()
+
+    def step(self, frame: np.ndarray) -> np.ndarray:
+        self.frames.append(frame)
+        return self.observation()
+
+    def observation(self) -> np.ndarray:
+        return np.concatenate(list(self.frames), axis=0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks: one line naming the flag, before any rendering starts
+# ---------------------------------------------------------------------------------------------
+def rendering_error(error: Exception) -> RuntimeError:
+    first_line = (str(error).strip().splitlines() or [""])[0]
+    return RuntimeError(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                        f"({type(error).__name__}: {first_line}); install {RENDER_PACKAGES}")
+
+
+def import_suite():
+    """dm_control's suite; it loads the OpenGL backend on import, so a broken one fails here."""
+    try:
+        from dm_control import suite
+    except (ImportError, RuntimeError, AttributeError, OSError) as error:
+        raise rendering_error(error) from None
+    return suite
+
+
+def dmc_task(env_id: str) -> Optional[tuple]:
+    """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
+    if "-" not in env_id:
+        return None
+    suite = import_suite()
+    domain, task = env_id.split("-", 1)
+    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
+
+
+def validate_args(args: Args) -> None:
+    """Raise ValueError with a one-line message naming the offending flag."""
+
+    def require(ok: bool, flag: str, allowed: str, value) -> None:
+        if not ok:
+            raise ValueError(f"{flag} must be {allowed} (got {value!r})")
+
+    if dmc_task(args.env_id) is None:
+        raise ValueError(f"--env-id {args.env_id!r} is not a DeepMind Control task: pixels need a DMC task as "
+                         "domain-task, such as hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk")
+    require(args.replay_ratio > 0, "--replay-ratio", "> 0 (fractions allowed: 0.5 = one update every 2 steps)",
+            args.replay_ratio)
+    require(args.frame_stack >= 1, "--frame-stack", "an integer >= 1", args.frame_stack)
+    require(args.action_repeat >= 1, "--action-repeat", "an integer >= 1", args.action_repeat)
+    require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
+    require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
+            f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
+    require(0.0 <= args.shrink_perturb_alpha <= 1.0, "--shrink-perturb-alpha", "in [0, 1]", args.shrink_perturb_alpha)
+    require(args.shrink_perturb_interval >= 1, "--shrink-perturb-interval", "an integer >= 1 (agent steps)",
+            args.shrink_perturb_interval)
+    networks = set(args.shrink_perturb_networks.split("+"))
+    require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
+            "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
+    require(args.policy_update_interval >= 1, "--policy-update-interval", "an integer >= 1",
+            args.policy_update_interval)
+    require(args.n_step is None or args.n_step >= 1, "--n-step", "an integer >= 1 or None (task default)", args.n_step)
+    require(args.adaptive_rr_low > 0 and args.adaptive_rr_high > 0, "--adaptive-rr-low/--adaptive-rr-high", "> 0",
+            (args.adaptive_rr_low, args.adaptive_rr_high))
+    require(args.adaptive_rr_check_episodes >= 1, "--adaptive-rr-check-episodes", "an integer >= 1",
+            args.adaptive_rr_check_episodes)
+    require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
+    require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
+    require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
+    require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
+    require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
+    require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
+    require(args.learning_starts >= 0, "--learning-starts", "an integer >= 0", args.learning_starts)
+    require(args.batch_size is None or args.batch_size >= 1, "--batch-size", "an integer >= 1 or None (task default)",
+            args.batch_size)
+    require(args.buffer_size is None or args.buffer_size >= 2, "--buffer-size", "an integer >= 2 or None (task default)",
+            args.buffer_size)
+    require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
+    require(0.0 <= args.tau <= 1.0, "--tau", "in [0, 1]", args.tau)
+    require(args.lr is None or args.lr > 0, "--lr", "> 0 or None", args.lr)
+    require(args.feature_dim is None or args.feature_dim >= 1, "--feature-dim", "an integer >= 1 or None",
+            args.feature_dim)
+    require(args.log_interval >= 1, "--log-interval", "an integer >= 1", args.log_interval)
+    require(args.max_episode_steps is None or args.max_episode_steps >= 1, "--max-episode-steps",
+            "an integer >= 1 or None", args.max_episode_steps)
+    require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
+    require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
+    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
+                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
+            args.run_name)
+    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
+            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+
+
+def configure_rendering(capture_video: bool) -> None:
+    """Frames are always rendered here: EGL unless MUJOCO_GL is set (done at import, before dm_control loads)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def video_path(args: Args, run_dir: str, global_step: int) -> Optional[str]:
+    """`videos/{run_name}/eval_{step}.mp4` with --capture-video, else None."""
+    if not args.capture_video:
+        return None
+    os.makedirs(os.path.join("videos", os.path.basename(run_dir)), exist_ok=True)
+    return os.path.join("videos", os.path.basename(run_dir), f"eval_{global_step}.mp4")
+
+
+# ---------------------------------------------------------------------------------------------
+# Starting a run: checks, resume, run directory, seeds
+# ---------------------------------------------------------------------------------------------
+def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
+    """(args, run_dir, checkpoint or None, device): the flags checked (and, with --resume, merged
+    with the checkpoint's), the run directory made and writable, generators seeded."""
+    validate_args(args)
+    checkpoint = None
+    if args.resume:
+        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
+        args = resume_args(args, checkpoint["args"], explicit)
+        run_dir = os.path.dirname(checkpoint["path"])
+        validate_args(args)
+    if args.num_threads:
+        torch.set_num_threads(args.num_threads)
+    configure_rendering(args.capture_video)
+    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
+        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+        for k in range(2, 1000):
+            if not os.path.exists(run_dir):
+                break
+            run_dir = f"{base}_{k}"
+    run_dir = run_dir or os.path.join("runs", args.run_name)
+    if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+        raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
+                              f"continue it with --resume {run_dir}, or choose another name")
+    try:  # an unwritable run directory fails now, not after hours of training
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, ".write_test"), "w") as f:
+            f.write("ok")
+        os.remove(os.path.join(run_dir, ".write_test"))
+    except OSError as error:
+        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
+    seed_everything(args.seed, args.torch_deterministic)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if device.type == "cpu":
+        keep_freed_cpu_memory()
+    return args, run_dir, checkpoint, device
+
+
+def seed_everything(seed: int, torch_deterministic: bool) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    torch.backends.cudnn.deterministic = torch_deterministic
+    torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
+
+
+class stop_signals:
+    """SIGTERM / SIGINT (pre-emption, Ctrl-C) while the block runs: the signal is noted in the list
+    the block gets, so the loop can finish its step, checkpoint and stop."""
+
+    def __enter__(self) -> list:
+        self.received = []
+        self.previous = {sig: signal.signal(sig, lambda signum, frame: self.received.append(signum))
+                         for sig in (signal.SIGTERM, signal.SIGINT)}
+        return self.received
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+# ---------------------------------------------------------------------------------------------
+# Logging: TensorBoard (W&B with --track), the progress bar, SPS
+# ---------------------------------------------------------------------------------------------
+def hyperparameter_table(values: dict) -> str:
+    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
+
+
+class RunLog:
+    def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
+        if args.track:
+            import wandb
+
+            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
+                       config={**vars(args), **resolved}, name=os.path.basename(run_dir), save_code=True,
+                       id=os.path.basename(run_dir), resume="allow")
+        from torch.utils.tensorboard import SummaryWriter
+        from tqdm import tqdm
+
+        # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(run_dir, purge_step=resumed_at + 1 if resumed_at is not None else None)
+        if resumed_at is None:  # the logged hyperparameters include the suite defaults actually used
+            self.writer.add_text("hyperparameters",
+                                 hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
+        self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
+                             disable=None if args.progress_bar else True, file=sys.stdout)
+        self.postfix = {}
+        self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.progress.close()
+        self.writer.close()
+
+    def scalars(self, values: dict, step: int, suffix: str = "") -> None:
+        for key, value in values.items():
+            self.writer.add_scalar(key + suffix, float(value), step)
+
+    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
+        self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
+
+    def start_clock(self, step: int) -> None:
+        """At every learning step; the first in this process starts the SPS clock (the warm-up is left out)."""
+        if self.sps_origin is None:
+            self.sps_origin = (time.time(), step - 1)
+
+    def losses(self, stats: dict, step: int, **counts) -> None:
+        """The last update's losses as losses/*, SPS and the given counts as charts/*."""
+        self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
+        sps = int((step - self.sps_origin[1]) / max(time.time() - self.sps_origin[0], 1e-9))
+        self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
+        self.postfix["SPS"] = sps
+        self.progress.set_postfix(self.postfix, refresh=False)
+
+    def evaluation(self, returns: list, step: int) -> float:
+        mean = float(np.mean(returns))
+        self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
+        self.postfix["eval"] = f"{mean:.1f}"
+        self.progress.set_postfix(self.postfix, refresh=False)
+        return mean
+
+    def step(self) -> None:
+        self.progress.update(1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints: everything a run needs to continue, written atomically, read without running code
+# ---------------------------------------------------------------------------------------------
+CHECKPOINT_NAME = "checkpoint.pt"
+# flags that may change when a run is resumed; every other flag must match the checkpoint
+RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
+                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
+                   "run_name"}
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be written, read or used: the message says why."""
+
+
+class NonFiniteError(RuntimeError):
+    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
+
+
+def agent_state(agent: VisualScaleAC) -> dict:
+    return {**{name: m.state_dict() for name, m in agent.networks().items()},
+            "critic_target": agent.critic_target.state_dict(),
+            **{f"{name}_optimizer": opt.state_dict() for name, opt in agent.optimizers().items()},
+            "initial_params": agent.initial_params, "fau_sum": agent.fau_sum.clone(), "fau_count": agent.fau_count}
+
+
+def load_agent_state(agent: VisualScaleAC, state: dict) -> None:
+    for name, module in agent.networks().items():
+        module.load_state_dict(state[name])
+    agent.critic_target.load_state_dict(state["critic_target"])
+    for name, opt in agent.optimizers().items():
+        opt.load_state_dict(state[f"{name}_optimizer"])
+    with torch.no_grad():
+        for name, tensors in state["initial_params"].items():
+            for mine, stored in zip(agent.initial_params[name], tensors):
+                mine.copy_(stored)
+        agent.fau_sum.copy_(state["fau_sum"])
+    agent.fau_count = state["fau_count"]
+
+
+BUFFER_FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions")
+
+
+def buffer_state(rb: FrameReplayBuffer) -> dict:
+    """The filled part only."""
+    return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
+            **{k: getattr(rb, k)[: rb.size].clone() for k in BUFFER_FIELDS}}
+
+
+def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
+    size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in BUFFER_FIELDS}
+    wrapped = size == state["capacity"] and ptr % state["capacity"] != 0
+    if wrapped and state["capacity"] != rb.max_capacity:  # may grow now: lay the ring out oldest first
+        order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])[-rb.max_capacity:]
+        data = {k: v[order] for k, v in data.items()}
+        size = ptr = len(order)
+    rb.size = 0
+    rb._allocate(max(min(size, rb.max_capacity), rb.capacity) if wrapped else state["capacity"])
+    for k in BUFFER_FIELDS:
+        getattr(rb, k)[:size] = data[k]
+    rb.ptr, rb.size = ptr, size
+    rb.size_tensor.fill_(rb.size)
+
+
+def schedule_state(schedule: UpdateSchedule) -> dict:
+    return {"replay_ratio": schedule.replay_ratio, "credit": schedule.credit, "last_fau": schedule.last_fau,
+            "switched_at": schedule.switched_at}
+
+
+def load_schedule_state(schedule: UpdateSchedule, state: dict) -> None:
+    schedule.replay_ratio, schedule.credit = state["replay_ratio"], state["credit"]
+    schedule.last_fau, schedule.switched_at = state["last_fau"], state["switched_at"]
+
+
+def generator_state(rng) -> list:
+    """A NumPy RandomState's state as tensors and plain numbers (weights_only loads it)."""
+    name, keys, pos, has_gauss, gauss = rng.get_state()
+    return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
+
+
+def rng_states(env, measure_rng: torch.Generator) -> dict:
+    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
+    (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation."""
+    version, internal, gauss = random.getstate()
+    states = {"python": [version, list(internal), gauss], "numpy": generator_state(np.random), "torch": torch.get_rng_state(),
+              "measure": measure_rng.get_state(),
+              "env": env.unwrapped.np_random.bit_generator.state,
+              "action_space": env.action_space.np_random.bit_generator.state}
+    if torch.cuda.is_available():
+        states["cuda"] = torch.cuda.get_rng_state_all()
+    if isinstance(env.unwrapped, PixelDMCEnv):
+        states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
+    return states
+
+
+def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
+    random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
+    s = states["numpy"]
+    np.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+    torch.set_rng_state(states["torch"])
+    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        measure_rng.set_state(states["measure"])
+    if "cuda" in states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(states["cuda"])
+    env.unwrapped.np_random.bit_generator.state = states["env"]
+    env.action_space.np_random.bit_generator.state = states["action_space"]
+    if "dmc_task" in states:
+        s = states["dmc_task"]
+        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+
+
+def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
+    """Agent, buffer and generators as the checkpoint left them; returns its counters."""
+    load_agent_state(agent, checkpoint["agent"])
+    load_buffer_state(rb, checkpoint["buffer"])
+    set_rng_states(checkpoint["rng"], env, measure_rng)
+    return checkpoint["run"]
+
+
+class Checkpoints:
+    """Where and when the run's checkpoints go: every `--checkpoint-interval` env steps, at the first
+    episode end past each multiple (no env state pending), and at a stop or the end."""
+
+    def __init__(self, args: Args, run_dir: str, global_step: int):
+        self.args, self.path = args, os.path.join(run_dir, CHECKPOINT_NAME)
+        self.next = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval if args.checkpoint_interval else 0
+
+    def due(self, global_step: int, episode_done: bool) -> bool:
+        return bool(self.args.checkpoint_interval) and episode_done and global_step >= self.next
+
+    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
+        params = non_finite_parameters(agent.param_groups())
+        if params:  # a checkpoint is never written over the last good one with broken parameters
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
+                                 f"the last good checkpoint {self.path} is kept")
+        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
+                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
+                         "run": counters, **extra}, self.path)
+        if self.args.checkpoint_interval and counters["global_step"] >= self.next:
+            self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
+
+
+def save_checkpoint(state: dict, path: str) -> None:
+    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
+    full disk during the write leaves the previous checkpoint whole."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)
+    except OSError as error:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise CheckpointError(f"could not write the checkpoint {path} ({error.strerror or error}); "
+                              "the previous checkpoint, if any, is intact") from None
+
+
+def load_checkpoint(path: str, script: str, device) -> dict:
+    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
+    crafted file cannot run code. `path` is the file or the run directory holding it."""
+    if os.path.isdir(path):
+        path = os.path.join(path, CHECKPOINT_NAME)
+    if not os.path.isfile(path):
+        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)
+    except Exception as error:  # an unpickler refusal, a truncated file, ...
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
+    if not isinstance(state, dict) or state.get("script") != script:
+        found = state.get("script") if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
+    state["path"] = path
+    return state
+
+
+def explicit_flags(argv: list) -> set:
+    """Args fields named on the command line (so that a resumed run can tell them from defaults)."""
+    names = set()
+    for word in argv:
+        if word.startswith("--"):
+            flag = word[2:].split("=", 1)[0]
+            flag = flag[3:] if flag.startswith("no-") else flag
+            names.add(flag.replace("-", "_"))
+    return names
+
+
+def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
+    """The checkpoint's Args, with the resumable flags given now. A flag named now (or any field,
+    when called from Python) that differs from the checkpoint is refused, naming each difference."""
+    current = vars(args)
+    named = set(current) if explicit is None else explicit & set(current)
+    differ = [f"--{k.replace('_', '-')} {current[k]!r} (checkpoint: {stored.get(k)!r})"
+              for k in sorted(named - RESUMABLE_FLAGS) if k in stored and current[k] != stored[k]]
+    if differ:
+        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
+    merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
+    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite guard: one look per env step at the last update's losses and at the parameters
+# ---------------------------------------------------------------------------------------------
+def non_finite_parameters(modules: dict) -> list:
+    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
+
+
+def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
+    """Stops the run at the first env step that leaves a non-finite loss (of its last update) or
+    parameter (one host read per env step); a non-finite value in an earlier update of the step
+    shows in the parameters."""
+    groups = agent.param_groups()
+    finite = torch.stack([torch.isfinite(v).all() for v in stats.values()] +
+                         [torch.isfinite(p).all() for params in groups.values() for p in params])
+    if bool(finite.all()):
+        return
+    bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
+    params = non_finite_parameters(groups)
+    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
+    raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
+                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+# ---------------------------------------------------------------------------------------------
+# Speed: one update as one function (--compile, --cudagraphs); the CPU allocator
+# ---------------------------------------------------------------------------------------------
 def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, with_actor: bool):
     """One gradient update, Lines 6-12 (and 15 when `with_actor`), as one function of no
     arguments, so that it can be compiled or captured as a CUDA graph whole."""
@@ -871,210 +1398,6 @@ class CudaGraphed:
         return self.out
 
 
-class UpdateSchedule:
-    """How many updates each agent step makes. A fractional replay ratio accumulates: 0.5 gives
-    one update every second step. Adaptive RR (Ma et al. 2024) switches once from the low to
-    the high ratio: every `check_episodes` episodes it compares the critic's mean FAU over the
-    episode that ends at the check with the previous check's value (at the first check: the FAU
-    of the first update) and switches when they differ by at most `fau_gap`."""
-
-    def __init__(self, args: Args):
-        self.args = args
-        self.replay_ratio = args.adaptive_rr_low if args.adaptive_rr else args.replay_ratio
-        self.credit = 0.0
-        self.last_fau: Optional[float] = None
-        self.switched_at: Optional[int] = None
-
-    def updates_this_step(self) -> int:
-        self.credit += self.replay_ratio
-        n = int(self.credit + 1e-9)  # 1e-9: 0.1 + 0.2 + ... sums must not lose an update to rounding
-        self.credit -= n
-        return n
-
-    def state_dict(self) -> dict:
-        return {"replay_ratio": self.replay_ratio, "credit": self.credit, "last_fau": self.last_fau,
-                "switched_at": self.switched_at}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.replay_ratio, self.credit = state["replay_ratio"], state["credit"]
-        self.last_fau, self.switched_at = state["last_fau"], state["switched_at"]
-
-    def record_initial_fau(self, agent: VisualScaleAC) -> None:
-        """The FAU of the first update(s): what the first check compares with."""
-        if self.args.adaptive_rr and self.last_fau is None and agent.fau_count > 0:
-            self.last_fau = agent.fau_sum.item() / agent.fau_count
-
-    def on_episode_end(self, episode: int, agent: VisualScaleAC, global_step: int) -> None:
-        if not self.args.adaptive_rr or self.switched_at is not None:
-            return
-        check = self.args.adaptive_rr_check_episodes
-        if episode % check == 0 and agent.fau_count > 0 and self.last_fau is not None:
-            fau = agent.fau_sum.item() / agent.fau_count  # mean over the episode before the check
-            if abs(fau - self.last_fau) <= self.args.adaptive_rr_fau_gap:
-                self.replay_ratio, self.switched_at = self.args.adaptive_rr_high, global_step
-            self.last_fau = fau
-        if episode % check == 0 or (episode + 1) % check == 0:  # the next window starts now
-            agent.fau_sum.zero_()
-            agent.fau_count = 0
-
-
-def evaluate(agent: VisualScaleAC, env: PixelDMCEnv, args: Args, seed: int, video_path: Optional[str] = None) -> list:
-    """Returns of `eval_episodes` episodes with the noiseless action mu(s)."""
-    returns, frames = [], []
-    for episode in range(args.eval_episodes):
-        stack = FrameStack(args.frame_stack)
-        frame, _ = env.reset(seed=seed + episode)
-        obs, done, episodic_return = stack.reset(frame), False, 0.0
-        while not done:
-            with torch.no_grad():
-                obs_t = torch.as_tensor(obs, device=agent.device).unsqueeze(0).float()
-                action = agent.actor(agent.encoder(obs_t))[0].cpu().numpy()
-            frame, reward, terminated, truncated, _ = env.step(action)
-            if video_path is not None and episode == 0:
-                frames.append(frame.transpose(1, 2, 0))
-            obs, episodic_return, done = stack.step(frame), episodic_return + reward, terminated or truncated
-        returns.append(episodic_return)
-    if frames:
-        from moviepy import ImageSequenceClip
-
-        ImageSequenceClip(frames, fps=env.metadata["render_fps"]).write_videofile(video_path, logger=None)
-    return returns
-
-
-# ---------------------------------------------------------------------------------------------
-# Checkpoints: everything a run needs to continue, written atomically, read without running code
-# ---------------------------------------------------------------------------------------------
-CHECKPOINT_NAME = "checkpoint.pt"
-# flags that may change when a run is resumed; every other flag must match the checkpoint
-RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name"}
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be written, read or used: the message says why."""
-
-
-class NonFiniteError(RuntimeError):
-    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
-
-
-def explicit_flags(argv: list) -> set:
-    """Args fields named on the command line (so that a resumed run can tell them from defaults)."""
-    names = set()
-    for word in argv:
-        if word.startswith("--"):
-            flag = word[2:].split("=", 1)[0]
-            flag = flag[3:] if flag.startswith("no-") else flag
-            names.add(flag.replace("-", "_"))
-    return names
-
-
-def numpy_rng_state() -> list:
-    name, keys, pos, has_gauss, gauss = np.random.get_state()
-    return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
-
-
-def set_numpy_rng_state(state: list) -> None:
-    np.random.set_state((state[0], state[1].numpy(), state[2], state[3], state[4]))
-
-
-def rng_states(env, measure_rng: torch.Generator) -> dict:
-    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
-    (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation."""
-    version, internal, gauss = random.getstate()
-    states = {"python": [version, list(internal), gauss], "numpy": numpy_rng_state(), "torch": torch.get_rng_state(),
-              "measure": measure_rng.get_state(),
-              "env": env.unwrapped.np_random.bit_generator.state,
-              "action_space": env.action_space.np_random.bit_generator.state}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
-    if isinstance(env.unwrapped, PixelDMCEnv):
-        name, keys, pos, has_gauss, gauss = env.unwrapped._env.task.random.get_state()
-        states["dmc_task"] = [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
-    return states
-
-
-def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
-    random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
-    set_numpy_rng_state(states["numpy"])
-    torch.set_rng_state(states["torch"])
-    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
-        measure_rng.set_state(states["measure"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
-    env.unwrapped.np_random.bit_generator.state = states["env"]
-    env.action_space.np_random.bit_generator.state = states["action_space"]
-    if "dmc_task" in states:
-        s = states["dmc_task"]
-        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
-
-
-def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
-    full disk during the write leaves the previous checkpoint whole."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError as error:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise CheckpointError(f"could not write the checkpoint {path} ({error.strerror or error}); "
-                              "the previous checkpoint, if any, is intact") from None
-
-
-def load_checkpoint(path: str, script: str, device) -> dict:
-    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
-    crafted file cannot run code. `path` is the file or the run directory holding it."""
-    if os.path.isdir(path):
-        path = os.path.join(path, CHECKPOINT_NAME)
-    if not os.path.isfile(path):
-        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
-    try:
-        state = torch.load(path, map_location=device, weights_only=True)
-    except Exception as error:  # an unpickler refusal, a truncated file, ...
-        first_line = (str(error).strip().splitlines() or [""])[0]
-        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
-    if not isinstance(state, dict) or state.get("script") != script:
-        found = state.get("script") if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
-    state["path"] = path
-    return state
-
-
-def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
-    """The checkpoint's Args, with the resumable flags given now. A flag named now (or any field,
-    when called from Python) that differs from the checkpoint is refused, naming each difference."""
-    current = vars(args)
-    named = set(current) if explicit is None else explicit & set(current)
-    differ = [f"--{k.replace('_', '-')} {current[k]!r} (checkpoint: {stored.get(k)!r})"
-              for k in sorted(named - RESUMABLE_FLAGS) if k in stored and current[k] != stored[k]]
-    if differ:
-        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
-    merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
-
-
-def non_finite_parameters(modules: dict) -> list:
-    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
-
-
-# ---------------------------------------------------------------------------------------------
-# Training
-# ---------------------------------------------------------------------------------------------
-def hyperparameter_table(values: dict) -> str:
-    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
-
-
 @functools.lru_cache(maxsize=None)  # loaded once: updates_on_the_heap runs every env step
 def glibc():
     """The C library when it is glibc (Linux), else None."""
@@ -1116,241 +1439,9 @@ def updates_on_the_heap(device):
         libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
 
 
-def seed_everything(seed: int, torch_deterministic: bool) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-    torch.backends.cudnn.deterministic = torch_deterministic
-    torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
-
-
-def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
-    """Runs (or resumes) one training run (Algorithm 2). Returns the agent, buffer and counters
-    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
-    validate_args(args)
-    checkpoint = None
-    if args.resume:
-        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
-        args = resume_args(args, checkpoint["args"], explicit)
-        run_dir = os.path.dirname(checkpoint["path"])
-        validate_args(args)
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    resolved = task_defaults(args)
-    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
-        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        for k in range(2, 1000):
-            if not os.path.exists(run_dir):
-                break
-            run_dir = f"{base}_{k}"
-    run_dir = run_dir or os.path.join("runs", args.run_name)
-    run_name = os.path.basename(run_dir)
-    checkpoint_path = os.path.join(run_dir, CHECKPOINT_NAME)
-    if checkpoint is None and os.path.exists(checkpoint_path):  # never overwrite a run's checkpoint
-        raise CheckpointError(f"--run-name {run_name!r}: {run_dir} already holds a checkpoint; continue it with "
-                              f"--resume {run_dir}, or choose another name")
-    try:  # an unwritable run directory fails now, not after hours of training
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, ".write_test"), "w") as f:
-            f.write("ok")
-        os.remove(os.path.join(run_dir, ".write_test"))
-    except OSError as error:
-        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
-
-    seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if device.type == "cpu":
-        keep_freed_cpu_memory()
-    env = make_env(args, args.seed)
-    eval_env = make_env(args, args.seed + 10_000)
-    act_dim = env.action_space.shape[0]
-    obs_shape = (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
-    agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)
-    # one slot per frame: T steps of an episode take T + 1 slots
-    rb = FrameReplayBuffer(min(resolved["buffer_size"], 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
-                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)
-    schedule = UpdateSchedule(args)
-    # measurements draw their replay samples from their own generator: measuring never changes the run
-    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
-
-    # the run's counters: all of them go into a checkpoint
-    run = {"global_step": 0, "num_updates": 0, "actor_updates": 0, "episode": 0, "shrink_perturb_steps": [],
-           "last_eval": float("nan"), "next_checkpoint": args.checkpoint_interval, "needs_reset": True}
-    if checkpoint is not None:
-        agent.load_state_dict(checkpoint["agent"])
-        rb.load_state_dict(checkpoint["buffer"])
-        schedule.load_state_dict(checkpoint["schedule"])
-        run.update(checkpoint["run"])
-        set_rng_states(checkpoint["rng"], env, measure_rng)
-        if args.checkpoint_interval:
-            run["next_checkpoint"] = (run["global_step"] // args.checkpoint_interval + 1) * args.checkpoint_interval
-    critic_step = make_update_step(agent, rb, args, with_actor=False)
-    critic_and_actor_step = make_update_step(agent, rb, args, with_actor=True)
-
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                   config={**vars(args), **resolved}, name=run_name, save_code=True, id=run_name, resume="allow")
-    from torch.utils.tensorboard import SummaryWriter
-
-    # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
-    writer = SummaryWriter(run_dir, purge_step=run["global_step"] + 1 if checkpoint else None)
-    if checkpoint is None:
-        writer.add_text("hyperparameters",
-                        hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
-
-    def log_dormant(data: dict, suffix: str, global_step: int) -> None:
-        for key, value in agent.dormant(data, args.dormant_tau).items():
-            writer.add_scalar(key + suffix, value, global_step)
-
-    def write_checkpoint(mid_episode: bool) -> None:
-        guard_finite(agent, run["global_step"], run["num_updates"], checkpoint_path, check_params=True)
-        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(args), "agent": agent.state_dict(),
-                         "buffer": rb.state_dict(), "schedule": schedule.state_dict(), "rng": rng_states(env, measure_rng),
-                         "mid_episode": mid_episode, "run": {**run, "needs_reset": True}}, checkpoint_path)
-
-    # SIGTERM / SIGINT (pre-emption, Ctrl-C): finish the current agent step, checkpoint, exit
-    stop_signal = []
-    previous_handlers = {sig: signal.signal(sig, lambda signum, frame: stop_signal.append(signum))
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
-
-    from tqdm import tqdm
-
-    progress = tqdm(total=args.total_timesteps, initial=run["global_step"], disable=None if args.progress_bar else True,
-                    unit="step", dynamic_ncols=True, file=sys.stdout)
-    postfix, stats = {}, {}
-    sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the seed frames
-    stack = FrameStack(args.frame_stack)
-    obs, episodic_return, episodic_length = None, 0.0, 0
-    try:
-        for global_step in range(run["global_step"] + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
-            if run["needs_reset"]:  # reset at the start of a step, so a checkpoint never holds a half-done env
-                frame, _ = env.reset(seed=args.seed if global_step == 1 else None)
-                obs = stack.reset(frame)
-                rb.add_first(frame)
-                episodic_return, episodic_length, run["needs_reset"] = 0.0, 0, False
-            frames_done = global_step * args.action_repeat
-            agent.std.fill_(std_schedule(global_step, resolved["std_schedule_steps"]))
-            # Line 3: a_t = mu(s_t) + noise of the scheduled std (uniform random during the seed frames)
-            if global_step <= args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                with torch.no_grad():
-                    obs_t = torch.as_tensor(obs, device=device).unsqueeze(0).float()
-                    action = sample_action(agent.actor(agent.encoder(obs_t)), agent.std, None)[0].cpu().numpy()
-            frame, reward, terminated, truncated, _ = env.step(action)
-            episodic_return += reward
-            episodic_length += 1
-            rb.add(action, reward, terminated, truncated, frame)  # Line 4: the new frame, stored once
-            obs = stack.step(frame)
-            episode_done = terminated or truncated
-            if episode_done:
-                run["episode"] += 1
-                for tag, x in [("", global_step), ("_by_frame", frames_done)]:
-                    writer.add_scalar(f"charts/episodic_return{tag}", episodic_return, x)
-                writer.add_scalar("charts/episodic_length", episodic_length, global_step)
-                schedule.on_episode_end(run["episode"], agent, global_step)
-                if schedule.switched_at == global_step:
-                    writer.add_scalar("charts/adaptive_rr_switch_step", global_step, global_step)
-                    writer.add_scalar("charts/adaptive_rr_switch_frame", frames_done, global_step)
-                run["needs_reset"] = True
-
-            # Lines 5-17: N_RR updates this step (a fraction accumulates over steps)
-            if global_step > args.learning_starts:
-                if sps_origin is None:
-                    sps_origin = (time.time(), global_step - 1)
-                n_updates = schedule.updates_this_step()
-                with updates_on_the_heap(device):
-                    for n_rr in range(1, n_updates + 1):
-                        if n_rr % args.policy_update_interval == 0 or n_rr == n_updates:  # Line 14
-                            stats = critic_and_actor_step()
-                            run["actor_updates"] += 1
-                        else:
-                            stats = critic_step()
-                run["num_updates"] += n_updates
-                agent.fau_count += n_updates if args.adaptive_rr else 0
-                schedule.record_initial_fau(agent)
-                guard_finite(agent, global_step, run["num_updates"], checkpoint_path)
-                if global_step % args.log_interval == 0:
-                    for key, value in stats.items():
-                        writer.add_scalar(f"losses/{key}", float(value), global_step)
-                    sps = int((global_step - sps_origin[1]) / max(time.time() - sps_origin[0], 1e-9))
-                    writer.add_scalar("charts/SPS", sps, global_step)
-                    writer.add_scalar("charts/frames", frames_done, global_step)
-                    writer.add_scalar("charts/gradient_updates", run["num_updates"], global_step)
-                    writer.add_scalar("charts/actor_updates", run["actor_updates"], global_step)
-                    writer.add_scalar("charts/replay_ratio", schedule.replay_ratio, global_step)
-                    writer.add_scalar("charts/exploration_std", agent.std.item(), global_step)
-                    postfix["SPS"] = sps
-                    progress.set_postfix(postfix, refresh=False)
-
-            # measurements see the agent as trained up to step t: before an S&P that falls on it
-            measurable = args.dormant_interval and rb.valid.any()
-            if measurable and global_step % args.dormant_interval == 0:
-                log_dormant(rb.sample(args.dormant_batch_size, measure_rng), "", global_step)
-
-            if args.eval_interval and global_step % args.eval_interval == 0:
-                video = None
-                if args.capture_video:
-                    os.makedirs(os.path.join("videos", run_name), exist_ok=True)
-                    video = os.path.join("videos", run_name, f"eval_{global_step}.mp4")
-                returns = evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, video)
-                run["last_eval"] = float(np.mean(returns))
-                for tag, x in [("", global_step), ("_by_frame", frames_done)]:
-                    writer.add_scalar(f"eval/episodic_return{tag}", run["last_eval"], x)
-                writer.add_scalar("eval/episodic_return_std", float(np.std(returns)), global_step)
-                postfix["eval"] = f"{run['last_eval']:.1f}"
-                progress.set_postfix(postfix, refresh=False)
-
-            # Lines 18-19: Shrink & Perturb every T_R agent steps
-            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
-                if data is not None:
-                    log_dormant(data, "_before_shrink_perturb", global_step)
-                agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
-                if data is not None:  # the same samples: the drop S&P causes
-                    log_dormant(data, "_after_shrink_perturb", global_step)
-                run["shrink_perturb_steps"].append(global_step)
-                writer.add_scalar("charts/shrink_perturb_events", len(run["shrink_perturb_steps"]), global_step)
-            progress.update(1)
-            run["global_step"] = global_step
-
-            # periodic checkpoints at the first episode end past each interval: no env state pending
-            if args.checkpoint_interval and episode_done and global_step >= run["next_checkpoint"]:
-                writer.flush()
-                write_checkpoint(mid_episode=False)
-                run["next_checkpoint"] = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval
-            if stop_signal:
-                writer.flush()
-                write_checkpoint(mid_episode=not episode_done)
-                raise KeyboardInterrupt(stop_signal[0])
-        write_checkpoint(mid_episode=not run["needs_reset"])  # the end of a run is always kept
-        if args.save_model:
-            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
-    finally:
-        for sig, handler in previous_handlers.items():
-            signal.signal(sig, handler)
-        progress.close()
-        writer.close()
-    return {"agent": agent, "buffer": rb, "num_updates": run["num_updates"], "actor_updates": run["actor_updates"],
-            "shrink_perturb_steps": run["shrink_perturb_steps"], "adaptive_rr_switch": schedule.switched_at,
-            "resolved": resolved, "run_dir": run_dir, "last_eval": run["last_eval"], "checkpoint_path": checkpoint_path,
-            "schedule": schedule}
-
-
-def guard_finite(agent, global_step: int, num_updates: int, checkpoint_path: str, check_params: bool = False) -> None:
-    """Stops the run at the first agent step whose updates produced a non-finite loss or Q value
-    (one flag per quantity, set on the device: one host read per step, not per update)."""
-    bad = [name for name, flag in zip(NONFINITE_QUANTITIES, agent.nonfinite.tolist()) if flag]
-    if bad or check_params:
-        params = non_finite_parameters(agent.param_groups())
-        if bad or params:
-            kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
-            raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
-                                 f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none yet'}; {kept}")
-
-
+# ---------------------------------------------------------------------------------------------
+# Model files (--save-model)
+# ---------------------------------------------------------------------------------------------
 def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
     """The final encoder, actor and critic alone (no buffer, no optimizer): small, for evaluation or video."""
     save_checkpoint({"format": 1, "script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": act_dim,

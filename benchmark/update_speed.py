@@ -338,7 +338,7 @@ def make_pixel(act_dim=4):
         return n_updates
 
     def info():  # after some updates, so that the Adam moments exist
-        return {"bytes_per_slot": rb.bytes_per_slot(), "agent_bytes": serialized_bytes(agent.state_dict())}
+        return {"bytes_per_slot": rb.bytes_per_slot(), "agent_bytes": serialized_bytes(scaleac_pixel.agent_state(agent))}
 
     return run, 1, info
 

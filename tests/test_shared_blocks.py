@@ -17,13 +17,13 @@ SHARED = {
                                 "evaluate"]},
     **{name: ALL for name in ["uniform_indices", "dormant_scores", "dormant_ratios"]},
     # the appendix
-    **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id", "start_run",
-                                "stop_signals", "RunLog", "buffer_state", "load_buffer_state", "generator_state",
-                                "rng_states", "set_rng_states", "restore_run", "Checkpoints", "check_finite",
-                                "CudaGraphed", "keep_freed_cpu_memory"]},
-    **{name: ALL for name in ["seed_everything", "hyperparameter_table", "CheckpointError", "NonFiniteError",
-                              "save_checkpoint", "load_checkpoint", "explicit_flags", "resume_args",
-                              "non_finite_parameters"]},
+    **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id",
+                                "buffer_state", "load_buffer_state", "rng_states", "CudaGraphed",
+                                "keep_freed_cpu_memory"]},
+    **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "hyperparameter_table", "RunLog",
+                              "CheckpointError", "NonFiniteError", "generator_state", "set_rng_states", "restore_run",
+                              "Checkpoints", "save_checkpoint", "load_checkpoint", "explicit_flags", "resume_args",
+                              "non_finite_parameters", "check_finite"]},
 }
 
 

@@ -132,7 +132,7 @@ def test_pixel_resume_restores_buffer_and_parameters_exactly(tmp_path, rendering
     assert checkpoint["run"]["global_step"] == 50
     # resuming with nothing left to do gives back exactly what was saved
     same = px.train(pixel_args(exp_name="part", total_timesteps=50, resume=first["checkpoint_path"]))
-    for key in px.FrameReplayBuffer.FIELDS:
+    for key in px.BUFFER_FIELDS:
         assert torch.equal(getattr(same["buffer"], key)[: same["buffer"].size],
                            getattr(first["buffer"], key)[: first["buffer"].size]), key
     for (name, p), q in zip(same["agent"].encoder.named_parameters(), first["agent"].encoder.parameters()):

@@ -70,7 +70,8 @@ def load_runs(paths: list) -> list:
         if not info.get("finished", True):
             continue
         runs.append({**info, "dir": run_dir, "scalars": read_scalars(run_dir)})
-    return runs
+    # curves and table columns in a stable order: by task, method, replay ratio, variant, seed
+    return sorted(runs, key=lambda r: (r["env_id"], r["method"], r["replay_ratio"], r.get("variant", ""), r["seed"]))
 
 
 def label_of(run: dict, by: str) -> str:

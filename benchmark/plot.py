@@ -147,7 +147,7 @@ def provenance(runs: list) -> dict:
             "commits": sorted({r.get("commit", "unknown") for r in runs}),
             "machines": sorted({r.get("machine", "unknown") for r in runs}),
             "seeds": sorted({int(r["seed"]) for r in runs}),
-            "commands": sorted({f"{r.get('script', '?')} {r.get('first_command', r.get('command', ''))}" for r in runs})}
+            "commands": sorted({r.get('first_command', r.get('command', '')) for r in runs})}
 
 
 def save(fig, out: str, meta: dict, command: str) -> None:

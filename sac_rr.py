@@ -6,7 +6,7 @@
 #   Figure 1: python sac_rr.py --env-id Hopper-v5 --replay-ratio 32 --policy-update-interval 20
 #   SR-SAC:   python sac_rr.py --env-id humanoid-run --replay-ratio 128 --reset-interval 2560000
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
-# checks, checkpoints, speed plumbing) is in the appendix at the end of the file.
+# checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
 import math
 import os

@@ -6,7 +6,7 @@
 #   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb --actor-q min
 #   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --actor-q min --adaptive-rr
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
-# checks, checkpoints, speed plumbing) is in the appendix at the end of the file.
+# checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import contextlib
 import ctypes
 import functools

@@ -7,7 +7,7 @@
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
-# checks, checkpoints, speed plumbing) is in the appendix at the end of the file.
+# checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
 import math
 import os

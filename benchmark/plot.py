@@ -7,6 +7,8 @@
     python benchmark/plot.py DIR --kind final-vs-rr --metric eval/episodic_return --out docs/figures/fig5
     python benchmark/plot.py DIR --kind ablation --metric eval/episodic_return --out docs/figures/fig6
     python benchmark/plot.py DIR --kind sensitivity --metric eval/episodic_return --out docs/figures/alpha
+    # our runs over a peer's published per-seed curves (dashed), up to the steps our runs reach
+    python benchmark/plot.py DIR --reference benchmark/reference/sr_sac_authors_cheetah-run.csv --max-step 40000 --out F
 
 Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
 seed, variant, commit, machine) and either `scalars.csv` or TensorBoard event files (read with
@@ -74,7 +76,34 @@ def load_runs(paths: list) -> list:
     return sorted(runs, key=lambda r: (r["env_id"], r["method"], r["replay_ratio"], r.get("variant", ""), r["seed"]))
 
 
+def load_reference(path: str) -> list:
+    """Published per-seed curves as runs: a CSV with columns method, env_id, replay_ratio (may be
+    empty), seed, step and one column per metric tag (e.g. eval/episodic_return)."""
+    import pandas as pd
+
+    frame = pd.read_csv(path)
+    tags = [c for c in frame.columns if c not in ("method", "env_id", "replay_ratio", "seed", "step")]
+    runs = []
+    for (method, env_id, seed), rows in frame.groupby(["method", "env_id", "seed"], sort=False):
+        rows = rows.sort_values("step")
+        ratio = rows["replay_ratio"].iloc[0]
+        runs.append({"method": method, "env_id": env_id, "seed": int(seed), "variant": "", "reference": path,
+                     "replay_ratio": float(ratio) if pd.notna(ratio) else float("nan"),
+                     "scalars": {tag: (rows["step"].to_numpy(np.int64), rows[tag].to_numpy(np.float64))
+                                 for tag in tags}})
+    return runs
+
+
+def up_to(runs: list, max_step: int) -> list:
+    """The runs with every curve cut at max_step."""
+    return [{**r, "scalars": {tag: (s[s <= max_step], v[s <= max_step]) for tag, (s, v) in r["scalars"].items()}}
+            for r in runs]
+
+
 def label_of(run: dict, by: str) -> str:
+    if run.get("reference"):  # a published curve: its method, and its replay ratio where the source gives one
+        ratio = run["replay_ratio"]
+        return run["method"] + (f" RR {ratio:g}" if ratio == ratio else "")
     if by == "method":
         return run["method"]
     if by == "replay_ratio":
@@ -167,6 +196,7 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
     import matplotlib.pyplot as plt
 
     groups = group(runs, by)
+    reference_labels = {label for (_, label), members in groups.items() if members[0].get("reference")}
     envs = ["all tasks (IQM)"] if aggregate == "iqm" else list(dict.fromkeys(env for env, _ in groups))
     fig, axes = plt.subplots(len(metrics_), len(envs), figsize=(4.5 * len(envs), 3.2 * len(metrics_)), squeeze=False)
     plotted = {}
@@ -184,7 +214,8 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
             ax = axes[row][col]
             for (m, e, label), (steps, mean, low, high, n) in plotted.items():
                 if m == metric and e == env:
-                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})")
+                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})",
+                                    linestyle="--" if label in reference_labels else "-")
                     ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
             ax.set_title(env if row == 0 else "")
             ax.set_xlabel("env steps")
@@ -322,6 +353,10 @@ def main(argv=None) -> int:
                         help="iqm: pool the tasks (rliable's stratified bootstrap)")
     parser.add_argument("--last", type=int, default=1, help="final value: mean of each run's last K logged points")
     parser.add_argument("--table-steps", nargs="+", type=int, default=[], help="steps of the Markdown table (curves)")
+    parser.add_argument("--reference", nargs="+", default=[],
+                        help="CSV files of published per-seed curves to draw beside the runs (dashed), e.g. "
+                             "benchmark/reference/sr_sac_authors_cheetah-run.csv")
+    parser.add_argument("--max-step", type=int, help="draw and tabulate env steps up to this one only")
     parser.add_argument("--out", required=True, help="output path without extension (.png, .pdf, .json are written)")
     args = parser.parse_args(argv)
     runs = load_runs(args.paths)
@@ -331,6 +366,12 @@ def main(argv=None) -> int:
         sys.exit(f"error: no finished runs (a run.json beside scalars.csv or event files) under {', '.join(args.paths)}")
     command = "python benchmark/plot.py " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = provenance(runs)
+    if args.reference:
+        meta["references"] = args.reference
+        runs = runs + [r for path in args.reference for r in load_reference(path)
+                       if r["env_id"] in {run["env_id"] for run in runs}]
+    if args.max_step is not None:
+        runs = up_to(runs, args.max_step)
     if args.kind == "curves":
         fig, plotted = plot_curves(runs, args.metric, args.label or default_label(runs), args.aggregate)
         save(fig, args.out, meta, command)

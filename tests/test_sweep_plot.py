@@ -209,6 +209,30 @@ def test_curves_mean_ci_table_and_files(tmp_path, capsys):
     assert meta["seeds"] == [1, 2, 3] and meta["commits"] == ["abc"] and "plot_command" in meta
 
 
+def test_published_reference_curves_are_drawn_beside_the_runs(tmp_path, capsys):
+    """A peer's per-seed curves (benchmark/reference/*.csv) join the figure and the table as their own
+    group, only for the tasks our runs cover, and --max-step cuts every curve at the same step."""
+    for seed, value in [(1, 100.0), (2, 300.0)]:
+        fake_run(tmp_path, "sr-sac", "cheetah-run", seed, [value / 2, value, 2 * value])
+    reference = tmp_path / "theirs.csv"
+    reference.write_text("method,env_id,replay_ratio,seed,step,eval/episodic_return\n"
+                         + "".join(f"sr-sac-authors,cheetah-run,8,{seed},{step},{value}\n"
+                                   for seed, base in [(0, 10.0), (1, 30.0)]
+                                   for step, value in [(5000, base), (10000, 2 * base), (15000, 3 * base)])
+                         + "redq-authors,walker-run,,0,5000,1.0\n")
+    out = tmp_path / "fig"
+    assert plot.main([str(tmp_path / "runs"), "--reference", str(reference), "--max-step", "10000",
+                      "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    header = next(line for line in text.splitlines() if line.startswith("| task | step |"))
+    assert "sr-sac-authors RR 8" in header and "walker-run" not in text and "redq-authors" not in header
+    row = next(line for line in text.splitlines() if line.startswith("| cheetah-run | 10000 |")).split("|")
+    assert row[3].strip().startswith("200 [") and row[4].strip().startswith("40 [")  # ours 100/300, theirs 20/60
+    assert "| cheetah-run | 15000 |" not in text  # cut at --max-step
+    meta = json.loads((tmp_path / "fig.json").read_text())
+    assert meta["references"] == [str(reference)] and meta["seeds"] == [1, 2]  # the provenance is ours
+
+
 def test_mean_and_ci_by_bootstrap():
     values = np.array([[1.0, 10.0], [2.0, 10.0], [3.0, 10.0], [4.0, 10.0]])
     mean, low, high = plot.mean_and_ci(values)

@@ -525,6 +525,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
             needs_reset=True))
+        log.checkpoint(checkpoints.path, global_step)
 
     with log, stop_signals() as stop, closing(env), closing(eval_env):
         needs_reset = True
@@ -583,6 +584,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         save(mid_episode=not needs_reset)  # the end of a run is always kept
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_dim, act_dim)
+        log.finish(global_step, last_eval)
     return {"agent": agent, "buffer": rb, "critic_updates": critic_updates, "actor_updates": actor_updates,
             "shrink_perturb_steps": shrink_perturb_steps, "resolved": resolved, "run_dir": run_dir,
             "last_eval": last_eval, "checkpoint_path": checkpoints.path}
@@ -823,11 +825,19 @@ class stop_signals:
 # ---------------------------------------------------------------------------------------------
 # Logging: TensorBoard (W&B with --track), the progress bar, SPS
 # ---------------------------------------------------------------------------------------------
+PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
+
+
 def hyperparameter_table(values: dict) -> str:
     return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
 
 
 class RunLog:
+    """TensorBoard (and W&B with --track) scalars, and what the console shows: a progress bar on a
+    terminal; without one (Slurm, nohup, a pipe, --no-progress-bar) CleanRL-style lines: the run
+    directory, finished episodes (at most one line every PRINT_INTERVAL_S), evaluations, checkpoints
+    and a last line with the final evaluation and the wall time."""
+
     def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
         if args.track:
             import wandb
@@ -845,8 +855,11 @@ class RunLog:
                                  hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
         self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
                              disable=None if args.progress_bar else True, file=sys.stdout)
+        self.lines = bool(self.progress.disable)  # no bar: print lines instead
         self.postfix = {}
         self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
+        self.started, self.last_episode_line = time.time(), -math.inf
+        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""))
 
     def __enter__(self):
         return self
@@ -855,32 +868,66 @@ class RunLog:
         self.progress.close()
         self.writer.close()
 
+    def say(self, line: str) -> None:
+        if self.lines:
+            print(line, flush=True)
+        else:
+            self.progress.write(line, file=sys.stdout)
+
+    def show(self, **postfix) -> None:
+        self.postfix.update(postfix)
+        self.progress.set_postfix(self.postfix, refresh=False)
+
     def scalars(self, values: dict, step: int, suffix: str = "") -> None:
         for key, value in values.items():
             self.writer.add_scalar(key + suffix, float(value), step)
 
     def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
         self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
+        self.show(episodic_return=f"{episodic_return:.1f}")
+        if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
+            self.last_episode_line = time.time()
+            print(f"global_step={step}, episodic_return={episodic_return:.1f}", flush=True)
 
     def start_clock(self, step: int) -> None:
-        """At every learning step; the first in this process starts the SPS clock (the warm-up is left out)."""
+        """At every learning step; the first in this process starts the SPS clock and the bar's time
+        estimate afresh (the fast warm-up steps would make it promise far too early an end)."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
+            if not self.progress.disable:  # the estimate: the mean rate since this moment
+                steps_done, self.progress.smoothing = self.progress.n, 0
+                self.progress.reset(self.progress.total)
+                self.progress.initial = self.progress.n = self.progress.last_print_n = steps_done
+
+    def sps(self, step: int) -> float:
+        since_time, since_step = self.sps_origin or (self.started, 0)
+        return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
 
     def losses(self, stats: dict, step: int, **counts) -> None:
         """The last update's losses as losses/*, SPS and the given counts as charts/*."""
         self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
-        sps = int((step - self.sps_origin[1]) / max(time.time() - self.sps_origin[0], 1e-9))
+        sps = self.sps(step)
         self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
-        self.postfix["SPS"] = sps
-        self.progress.set_postfix(self.postfix, refresh=False)
+        self.show(SPS=f"{sps:g}")
 
     def evaluation(self, returns: list, step: int) -> float:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
-        self.postfix["eval"] = f"{mean:.1f}"
-        self.progress.set_postfix(self.postfix, refresh=False)
+        self.show(eval=f"{mean:.1f}")
+        if self.lines:
+            print(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
+                  f"SPS={self.sps(step):g}", flush=True)
         return mean
+
+    def checkpoint(self, path: str, step: int) -> None:
+        self.show(checkpoint=step)
+        if self.lines:
+            print(f"global_step={step}, checkpoint written: {path}", flush=True)
+
+    def finish(self, step: int, last_eval: float) -> None:
+        minutes, seconds = divmod(int(time.time() - self.started), 60)
+        self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
+                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}")
 
     def step(self) -> None:
         self.progress.update(1)

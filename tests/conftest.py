@@ -86,3 +86,14 @@ def rendering():
         if os.environ.get("SCALEAC_REQUIRE_RENDERING") == "1":
             pytest.fail(message)
         pytest.skip(message)
+
+
+def assert_console_lines(stdout: str, run_dir, total: int) -> None:
+    """Without a terminal the scripts print CleanRL-style lines (issue 13): where they log, episodes,
+    evaluations, checkpoints and a last line with the final evaluation and the wall time."""
+    lines = stdout.strip().splitlines()
+    assert lines[0] == f"run directory: runs/{run_dir.name}"
+    assert any(line.startswith("global_step=") and ", episodic_return=" in line for line in lines)
+    assert any(line.startswith(f"global_step={total}, eval/episodic_return=") and "SPS=" in line for line in lines)
+    assert f"global_step={total}, checkpoint written: runs/{run_dir.name}/checkpoint.pt" in lines
+    assert lines[-1].startswith(f"done: global_step={total}, last eval/episodic_return=") and "wall time" in lines[-1]

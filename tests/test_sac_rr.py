@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import sac_rr
-from conftest import read_scalars
+from conftest import assert_console_lines, read_scalars
 
 
 def tiny_args(**overrides):
@@ -287,6 +287,7 @@ def test_smoke_cli_hopper(tmp_path, script_path):
     assert result.returncode == 0, result.stderr
     (run_dir,) = (tmp_path / "runs").iterdir()
     scalars = read_scalars(str(run_dir))
+    assert_console_lines(result.stdout, run_dir, 400)
     for tag in ["charts/episodic_return", "charts/SPS", "charts/gradient_updates", "losses/qf_loss",
                 "losses/actor_loss", "losses/alpha", "losses/alpha_loss", "eval/episodic_return", "dormant/critic",
                 "dormant/actor", "dormant/critic_layer1", "dormant/actor_layer2", "charts/resets"]:
@@ -317,3 +318,48 @@ def test_sac_learns_inverted_pendulum():
                        eval_interval=4000, eval_episodes=5, dormant_interval=0, progress_bar=False)
     out = sac_rr.train(args)
     assert out["last_eval"] >= 500.0
+
+
+def test_progress_bar_estimates_the_time_left_from_the_learning_steps(tmp_path, monkeypatch):
+    """The warm-up's random steps are a thousand times faster than learning steps: the bar's estimate
+    of the time left is the mean rate since learning started, not one the warm-up inflates."""
+    import io
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(sys, "stdout", Terminal())
+    clock = [0.0]
+    args = tiny_args(total_timesteps=2000, progress_bar=True)
+    log = sac_rr.RunLog(args, str(tmp_path), {}, resumed_at=None)
+    assert not log.progress.disable and not log.lines
+    log.progress._time = lambda: clock[0]
+    log.progress.start_t = log.progress.last_print_t = 0.0
+    for _ in range(1000):  # the warm-up: 1 ms a step
+        clock[0] += 0.001
+        log.step()
+    log.start_clock(1001)
+    for _ in range(10):  # learning: 1 s a step
+        clock[0] += 1.0
+        log.step()
+    state = log.progress.format_dict
+    rate = state["rate"] or (state["n"] - state["initial"]) / state["elapsed"]
+    assert 900 < (state["total"] - state["n"]) / rate < 1100  # 990 steps left at 1 step/s
+    log.progress.close()
+    log.writer.close()
+
+
+def test_episode_lines_are_rate_limited_without_a_terminal(tmp_path, capsys, monkeypatch):
+    clock = [100.0]
+    monkeypatch.setattr(sac_rr.time, "time", lambda: clock[0])
+    log = sac_rr.RunLog(tiny_args(), str(tmp_path), {}, resumed_at=None)
+    for step in (10, 20, 30):  # three short episodes within one second: one line
+        clock[0] += 0.3
+        log.episode(1.0, 10, step)
+    clock[0] += sac_rr.PRINT_INTERVAL_S
+    log.episode(2.0, 10, 40)
+    log.writer.close()
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [f"run directory: {tmp_path}", "global_step=10, episodic_return=1.0",
+                     "global_step=40, episodic_return=2.0"]

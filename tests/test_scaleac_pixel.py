@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 import scaleac_pixel as px
-from conftest import read_scalars
+from conftest import assert_console_lines, read_scalars
 
 
 def tiny_args(**overrides):
@@ -321,6 +321,18 @@ def test_smoke_renders_real_frames(rendering, tmp_path):
         assert tag in scalars, tag
     assert scalars["eval/episodic_return_by_frame"][0][0] == 140  # 70 agent steps x action repeat 2
     assert list((tmp_path / "videos").rglob("*.mp4"))
+
+
+@pytest.mark.slow
+def test_smoke_cli_prints_lines_without_a_terminal(rendering, tmp_path, script_path):
+    cmd = [sys.executable, script_path("scaleac_pixel.py"), "--env-id", "cartpole-swingup", "--total-timesteps", "60",
+           "--learning-starts", "40", "--batch-size", "8", "--hidden-dim", "32", "--feature-dim", "16",
+           "--num-critics", "4", "--eval-interval", "60", "--eval-episodes", "1", "--dormant-interval", "0",
+           "--max-episode-steps", "25", "--log-interval", "10", "--num-threads", "1"]
+    result = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    (run_dir,) = (tmp_path / "runs").iterdir()
+    assert_console_lines(result.stdout, run_dir, 60)
 
 
 @pytest.mark.slow

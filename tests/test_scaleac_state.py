@@ -8,7 +8,7 @@ import torch.nn as nn
 
 import sac_rr
 import scaleac_state as sa
-from conftest import read_scalars
+from conftest import assert_console_lines, read_scalars
 
 
 def tiny_args(**overrides):
@@ -293,6 +293,7 @@ def test_smoke_cli_hopper(tmp_path, script_path):
     assert result.returncode == 0, result.stderr
     (run_dir,) = (tmp_path / "runs").iterdir()
     scalars = read_scalars(str(run_dir))
+    assert_console_lines(result.stdout, run_dir, 340)
     for tag in SMOKE_TAGS + ["charts/shrink_perturb_events"]:
         assert tag in scalars, tag
     assert scalars["charts/gradient_updates"][-1] == (340, 320.0)

@@ -384,12 +384,14 @@ class SAC:
     def update_critic(self, data: dict, noise=None) -> dict:
         target = self.critic_target(data, noise)
         q_values = self.qf(data["obs"], data["actions"])  # [2, B]
-        # each critic's MSE, summed over critics (gradients as if each had its own loss)
-        qf_loss = (q_values - target).pow(2).mean(dim=1).sum()
+        # each critic's MSE to the y of Eq. (1); their sum is minimised (gradients as if each had its own loss)
+        qf_losses = (q_values - target).pow(2).mean(dim=1)  # [2]
         self.q_optimizer.zero_grad(set_to_none=True)
-        qf_loss.backward()
+        qf_losses.sum().backward()
         self.q_optimizer.step()
-        return {"qf_loss": qf_loss.detach(), "qf1_values": q_values[0].detach().mean(), "qf2_values": q_values[1].detach().mean()}
+        qf_losses = qf_losses.detach()  # logged as CleanRL does: the mean over critics, and each one
+        return {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
+                "qf1_values": q_values[0].detach().mean(), "qf2_values": q_values[1].detach().mean()}
 
     @torch.no_grad()
     def update_target(self) -> None:

@@ -363,3 +363,17 @@ def test_episode_lines_are_rate_limited_without_a_terminal(tmp_path, capsys, mon
     lines = capsys.readouterr().out.splitlines()
     assert lines == [f"run directory: {tmp_path}", "global_step=10, episodic_return=1.0",
                      "global_step=40, episodic_return=2.0"]
+
+
+def test_qf_loss_is_the_mean_over_critics_and_each_is_logged():
+    """losses/qf_loss means the same in every script and in CleanRL: the mean of the critics' MSEs
+    (the sum is what is minimised); qf1_loss / qf2_loss are each critic's own."""
+    torch.manual_seed(0)
+    agent = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), tiny_args(), torch.device("cpu"))
+    data = filled_buffer().sample(32)
+    target = agent.critic_target(data, noise=torch.zeros(32, 2))
+    q_values = agent.qf(data["obs"], data["actions"]).detach()
+    stats = agent.update_critic(data, noise=torch.zeros(32, 2))
+    for i, key in enumerate(["qf1_loss", "qf2_loss"]):
+        torch.testing.assert_close(stats[key], (q_values[i] - target).pow(2).mean())
+    torch.testing.assert_close(stats["qf_loss"], (stats["qf1_loss"] + stats["qf2_loss"]) / 2)

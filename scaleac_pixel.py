@@ -9,6 +9,7 @@
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import contextlib
 import ctypes
+import importlib.util
 import functools
 import math
 import os
@@ -169,6 +170,9 @@ class Args:
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
     """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
+
+    def __post_init__(self):
+        self.env_id = canonical_env_id(self.env_id)  # appendix: the Shimmy / CleanRL spelling of DMC tasks too
 
 
 # ---------------------------------------------------------------------------------------------
@@ -904,6 +908,16 @@ def import_suite():
     return suite
 
 
+DMC_PREFIX, DMC_SUFFIX = "dm_control/", "-v0"  # Shimmy's and CleanRL's spelling: dm_control/hopper-hop-v0
+
+
+def canonical_env_id(env_id: str) -> str:
+    """`dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
+    if env_id.startswith(DMC_PREFIX) and env_id.endswith(DMC_SUFFIX):
+        return env_id[len(DMC_PREFIX):-len(DMC_SUFFIX)]
+    return env_id
+
+
 def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if "-" not in env_id:
@@ -969,6 +983,16 @@ def validate_args(args: Args) -> None:
             args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+    require(args.hidden_dim >= 1, "--hidden-dim", "an integer >= 1", args.hidden_dim)
+    # what the flags mean together, with the task defaults resolved
+    resolved, learning_starts = task_defaults(args), args.learning_starts
+    require(learning_starts < args.total_timesteps, "--learning-starts",
+            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", learning_starts)
+    capacity = min(resolved["buffer_size"], args.total_timesteps)
+    require(resolved["batch_size"] <= capacity, "--batch-size",
+            f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved["batch_size"])
+    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
+            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
 
 
 def configure_rendering(capture_video: bool) -> None:
@@ -1010,13 +1034,18 @@ def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
     if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    try:  # an unwritable run directory fails now, not after hours of training
+    # an unwritable run directory fails now, not after hours of training; a directory made only for
+    # this test is removed again (the logger makes it for good), so a failed start leaves nothing behind
+    made = [path for path in (os.path.dirname(run_dir), run_dir) if path and not os.path.exists(path)]
+    try:
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, ".write_test"), "w") as f:
             f.write("ok")
         os.remove(os.path.join(run_dir, ".write_test"))
     except OSError as error:
         raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
+    for path in reversed(made):
+        os.rmdir(path)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":

@@ -9,6 +9,7 @@
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
+import importlib.util
 import math
 import os
 import random
@@ -142,6 +143,9 @@ class Args:
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
     """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
+
+    def __post_init__(self):
+        self.env_id = canonical_env_id(self.env_id)  # appendix: the Shimmy / CleanRL spelling of DMC tasks too
 
 
 # ---------------------------------------------------------------------------------------------
@@ -699,6 +703,16 @@ ENV_ID_HELP = (
 )
 
 
+DMC_PREFIX, DMC_SUFFIX = "dm_control/", "-v0"  # Shimmy's and CleanRL's spelling: dm_control/hopper-hop-v0
+
+
+def canonical_env_id(env_id: str) -> str:
+    """`dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
+    if env_id.startswith(DMC_PREFIX) and env_id.endswith(DMC_SUFFIX):
+        return env_id[len(DMC_PREFIX):-len(DMC_SUFFIX)]
+    return env_id
+
+
 def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if env_id in gym.registry or "-" not in env_id:
@@ -713,6 +727,16 @@ def check_env_id(env_id: str) -> None:
     if env_id in gym.registry or dmc_task(env_id) is not None:
         return
     raise ValueError(f"--env-id {env_id!r} is not a known environment: use {ENV_ID_HELP}")
+
+
+def fractional_replay_ratio(argv: list) -> Optional[str]:
+    """The value given to --replay-ratio when it is not an integer, else None."""
+    for i, arg in enumerate(argv):
+        value = arg.split("=", 1)[1] if arg.startswith("--replay-ratio=") else (
+            argv[i + 1] if arg == "--replay-ratio" and i + 1 < len(argv) else None)
+        if value is not None and not value.lstrip("+-").isdigit():
+            return value
+    return None
 
 
 def validate_args(args: Args) -> None:
@@ -756,7 +780,20 @@ def validate_args(args: Args) -> None:
             args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+    require(args.hidden_dim >= 1, "--hidden-dim", "an integer >= 1", args.hidden_dim)
+    require(args.q_lr > 0, "--q-lr", "> 0", args.q_lr)
+    require(args.policy_lr > 0, "--policy-lr", "> 0", args.policy_lr)
+    require(args.alpha_lr > 0, "--alpha-lr", "> 0", args.alpha_lr)
     check_env_id(args.env_id)
+    # what the flags mean together, with the suite defaults resolved
+    learning_starts = suite_defaults(args)["learning_starts"]
+    require(learning_starts < args.total_timesteps, "--learning-starts",
+            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", learning_starts)
+    capacity = min(args.buffer_size, args.total_timesteps)
+    require(args.batch_size <= capacity, "--batch-size",
+            f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", args.batch_size)
+    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
+            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -785,13 +822,18 @@ def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
     if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    try:  # an unwritable run directory fails now, not after hours of training
+    # an unwritable run directory fails now, not after hours of training; a directory made only for
+    # this test is removed again (the logger makes it for good), so a failed start leaves nothing behind
+    made = [path for path in (os.path.dirname(run_dir), run_dir) if path and not os.path.exists(path)]
+    try:
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, ".write_test"), "w") as f:
             f.write("ok")
         os.remove(os.path.join(run_dir, ".write_test"))
     except OSError as error:
         raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
+    for path in reversed(made):
+        os.rmdir(path)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
@@ -1239,6 +1281,9 @@ def load_model(path: str, device="cpu"):
 
 
 if __name__ == "__main__":
+    if fractional_replay_ratio(sys.argv[1:]):  # before tyro, whose message for it is a box of text
+        sys.exit(f"error: --replay-ratio must be an integer >= 1 here (got {fractional_replay_ratio(sys.argv[1:])!r}); "
+                 "fractional ratios (0.5 = one update every 2 env steps) are for scaleac_pixel.py")
     cli_args = tyro.cli(Args)
     configure_rendering(cli_args.capture_video)
     try:

@@ -1,0 +1,101 @@
+"""What a new user meets first (issue 13): every bad input refused in one line naming the flag,
+before a run directory exists; the ecosystem's DMC spelling accepted; a failed start leaves nothing."""
+import importlib.util
+import os
+import subprocess
+import sys
+
+import pytest
+
+import sac_rr
+import scaleac_pixel as px
+import scaleac_state as sa
+from test_sac_rr import tiny_args as sac_args
+from test_scaleac_pixel import tiny_args as pixel_args
+from test_scaleac_state import tiny_args as state_args
+
+SCRIPTS = {"sac_rr": (sac_rr, sac_args), "scaleac_state": (sa, state_args), "scaleac_pixel": (px, pixel_args)}
+
+
+def cases():
+    for name in SCRIPTS:
+        yield name, dict(hidden_dim=0), "--hidden-dim"
+        yield name, dict(batch_size=0), "--batch-size"
+        yield name, dict(total_timesteps=100, learning_starts=100), "--learning-starts"  # no update would ever run
+        yield name, dict(buffer_size=16, batch_size=32), "--batch-size"  # more than the replay holds
+        yield name, dict(total_timesteps=300, learning_starts=10, batch_size=301, buffer_size=1000), "--batch-size"
+    for name in ("sac_rr", "scaleac_state"):
+        yield name, dict(buffer_size=0), "--buffer-size"
+        yield name, dict(q_lr=0.0), "--q-lr"
+        yield name, dict(policy_lr=-1e-4), "--policy-lr"
+        yield name, dict(alpha_lr=0.0), "--alpha-lr"
+        yield name, dict(total_timesteps=3000, learning_starts=None), "--learning-starts"  # the suite default, 5000
+    yield "scaleac_state", dict(num_critics=0, num_min_critics=0), "--num-critics"
+    yield "scaleac_pixel", dict(feature_dim=0), "--feature-dim"
+    yield "scaleac_pixel", dict(buffer_size=1), "--buffer-size"
+    yield "scaleac_pixel", dict(frame_stack=0), "--frame-stack"
+
+
+@pytest.mark.parametrize("script, overrides, flag", list(cases()))
+def test_size_and_consistency_flags_are_refused(script, overrides, flag):
+    module, make_args = SCRIPTS[script]
+    with pytest.raises(ValueError, match=f"^{flag} must be") as error:
+        module.validate_args(make_args(**overrides))
+    assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_the_defaults_pass(script):
+    module, make_args = SCRIPTS[script]
+    module.validate_args(make_args())
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_track_without_wandb_names_the_extra(script, monkeypatch):
+    module, make_args = SCRIPTS[script]
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(ValueError, match=r"^--track .*scaleac-clean\[track\]"):
+        module.validate_args(make_args(track=True))
+
+
+@pytest.mark.parametrize("script, argv, words", [
+    ("sac_rr.py", ["--hidden-dim", "0"], ["--hidden-dim", ">= 1"]),
+    ("scaleac_state.py", ["--total-timesteps", "3000"], ["--learning-starts", "5000", "3000"]),
+    ("scaleac_state.py", ["--replay-ratio", "0.5"], ["--replay-ratio", "scaleac_pixel.py"]),
+    ("sac_rr.py", ["--replay-ratio=0.25"], ["--replay-ratio", "scaleac_pixel.py"]),
+    ("scaleac_pixel.py", ["--batch-size", "512", "--buffer-size", "100"], ["--batch-size", "100"]),
+])
+def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, script_path, script, argv, words):
+    result = subprocess.run([sys.executable, script_path(script), *argv], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode != 0
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and all(word in lines[0] for word in words), result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script, env_id, canonical", [
+    ("sac_rr", "dm_control/hopper-hop-v0", "hopper-hop"),
+    ("scaleac_state", "dm_control/cartpole-swingup-v0", "cartpole-swingup"),
+    ("scaleac_pixel", "dm_control/walker-stand-v0", "walker-stand"),
+    ("scaleac_state", "Hopper-v5", "Hopper-v5"),
+])
+def test_the_ecosystem_spelling_of_dmc_tasks_is_accepted(script, env_id, canonical):
+    module, make_args = SCRIPTS[script]
+    args = make_args(env_id=env_id)
+    assert args.env_id == canonical  # resolved once, so run names, suite defaults and checkpoints see one id
+    module.validate_args(args)
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_a_failed_start_leaves_no_run_directory(script, tmp_path, monkeypatch):
+    module, make_args = SCRIPTS[script]
+
+    def broken_env(*args, **kwargs):
+        raise RuntimeError("the simulator would not start")
+
+    monkeypatch.setattr(module, "make_env", broken_env)
+    with pytest.raises(RuntimeError, match="would not start"):
+        module.train(make_args())
+    assert not os.path.exists(tmp_path / "runs")

@@ -1014,13 +1014,12 @@ def video_path(args: Args, run_dir: str, global_step: int) -> Optional[str]:
 def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
     """(args, run_dir, checkpoint or None, device): the flags checked (and, with --resume, merged
     with the checkpoint's), the run directory made and writable, generators seeded."""
-    validate_args(args)
     checkpoint = None
-    if args.resume:
+    if args.resume:  # the flags are checked as the run will use them: merged with the checkpoint's
         checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
         args = resume_args(args, checkpoint["args"], explicit)
         run_dir = os.path.dirname(checkpoint["path"])
-        validate_args(args)
+    validate_args(args)
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     configure_rendering(args.capture_video)
@@ -1538,7 +1537,6 @@ def load_model(path: str, device="cpu") -> "VisualScaleAC":
 if __name__ == "__main__":
     cli_args = tyro.cli(Args)
     try:
-        validate_args(cli_args)
         train(cli_args, explicit=explicit_flags(sys.argv[1:]))
     except (ValueError, CheckpointError, NonFiniteError) as error:
         sys.exit(f"error: {error}")

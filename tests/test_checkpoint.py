@@ -275,7 +275,7 @@ def test_save_model_is_small_and_loads_for_evaluation(tmp_path):
 
 
 def test_checkpoint_size_per_transition(tmp_path):
-    out = sac_rr.train(tiny_sac(total_timesteps=2000, learning_starts=2000))
+    out = sac_rr.train(tiny_sac(total_timesteps=2000, learning_starts=1999))
     size = os.path.getsize(out["checkpoint_path"])
     per_transition = (2 * 11 + 3 + 2) * 4  # obs, next obs, action, reward, termination (float32)
     assert 2000 * per_transition <= size <= 2000 * per_transition + 3_000_000  # + networks and optimizer state

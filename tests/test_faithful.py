@@ -202,9 +202,10 @@ def test_suite_defaults_learning_starts_and_target_entropy():
         assert (dmc["suite"], dmc["learning_starts"], dmc["target_entropy"]) == ("dmc", 10_000, -10.5)  # SR-SAC's
         given = module.suite_defaults(module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), 21)
         assert (given["learning_starts"], given["target_entropy"]) == (7, -3.0)
-    # the run uses them: a DMC run of 30 steps makes no update (10000 random steps) and logs them
-    out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=30, learning_starts=None))
-    assert out["num_updates"] == 0 and out["resolved"]["learning_starts"] == 10_000
+    # the run uses them: a DMC run of 10001 steps makes 10000 random steps, then its first update
+    out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=10_001, learning_starts=None,
+                                  replay_ratio=1))
+    assert out["num_updates"] == 1 and out["resolved"]["learning_starts"] == 10_000
     assert out["agent"].target_entropy == -0.5
 
 
@@ -656,7 +657,7 @@ def test_dormant_scores_of_signed_activations_by_hand():
 # Termination versus truncation
 # ------------------------------------------------------------------------------------------
 def test_state_loop_terminations_and_truncations():
-    out = sa.train(state_args(sa, total_timesteps=400, learning_starts=400, max_episode_steps=25))
+    out = sa.train(state_args(sa, total_timesteps=400, learning_starts=399, max_episode_steps=25))
     rb, agent = out["buffer"], out["agent"]
     obs, next_obs = rb.obs[: rb.size].numpy(), rb.next_obs[: rb.size].numpy()
     terminations = rb.terminations[: rb.size].numpy()
@@ -683,7 +684,7 @@ def test_state_dmc_wrapper_terminal_versus_time_limit(module):
     assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.LAST, 2.0, 1.0, obs))[1:] == (2.0, False, True)
     assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.MID, 2.0, 1.0, obs))[1:] == (2.0, False, False)
     # the real time limit (discount 1) ends as a truncation, which the state loop stores as not terminated
-    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=60, learning_starts=60,
+    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=60, learning_starts=59,
                                   max_episode_steps=20))
     rb = out["buffer"]
     assert rb.terminations[: rb.size].sum() == 0
@@ -744,7 +745,7 @@ def test_pixel_loop_terminations_and_truncations(monkeypatch, rendering):
         return env
 
     monkeypatch.setattr(px, "make_env", make_env)
-    out = px.train(pixel_args(total_timesteps=30, learning_starts=30, max_episode_steps=10, n_step=3))
+    out = px.train(pixel_args(total_timesteps=30, learning_starts=29, max_episode_steps=10, n_step=3))
     rb = out["buffer"]
     ends = rb.episode_ends[: rb.size].nonzero().flatten().tolist()
     terms = rb.terminations[: rb.size].nonzero().flatten().tolist()

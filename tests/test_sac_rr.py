@@ -183,7 +183,7 @@ def hopper_is_healthy(obs):
 
 
 def test_truncation_and_termination_gymnasium():
-    out = sac_rr.train(tiny_args(total_timesteps=400, learning_starts=400, max_episode_steps=25))
+    out = sac_rr.train(tiny_args(total_timesteps=400, learning_starts=399, max_episode_steps=25))
     rb, agent = out["buffer"], out["agent"]
     obs, next_obs = rb.obs[: rb.size].numpy(), rb.next_obs[: rb.size].numpy()
     terminations = rb.terminations[: rb.size].numpy()
@@ -220,11 +220,11 @@ def test_dmc_time_step_mapping():
 
 
 def test_dmc_time_limit_is_a_truncation():
-    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=100, learning_starts=100))
+    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=100, learning_starts=99))
     rb, agent = out["buffer"], out["agent"]
     # DMC episodes end only by the 1000-step limit: nothing terminates within 100 steps ...
     assert rb.terminations[: rb.size].sum() == 0
-    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=60, learning_starts=60, max_episode_steps=20))
+    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=60, learning_starts=59, max_episode_steps=20))
     rb = out["buffer"]
     # ... and a time-limit end is stored as a truncation whose s' is the final state, not the reset state
     assert rb.terminations[: rb.size].sum() == 0

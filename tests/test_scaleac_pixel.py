@@ -293,7 +293,8 @@ def test_bad_input_cli(tmp_path, script_path):
 
 def test_broken_opengl_is_one_clear_error(tmp_path, script_path):
     env = {**__import__("os").environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "osmesa"}  # EGL cannot load
-    result = subprocess.run([sys.executable, script_path("scaleac_pixel.py"), "--total-timesteps", "5"], cwd=tmp_path,
+    result = subprocess.run([sys.executable, script_path("scaleac_pixel.py"), "--total-timesteps", "5",
+                             "--learning-starts", "2", "--batch-size", "2"], cwd=tmp_path,
                             capture_output=True, text=True, timeout=120, env=env)
     assert result.returncode != 0
     lines = result.stderr.strip().splitlines()

@@ -106,7 +106,7 @@ def test_initial_parameters_are_the_ones_built_not_a_fresh_draw():
 def test_shrink_perturb_fires_at_multiples_of_the_interval():
     out = sa.train(tiny_args(total_timesteps=250, learning_starts=230, shrink_perturb_interval=60, replay_ratio=1))
     assert out["shrink_perturb_steps"] == [60, 120, 180, 240]
-    out = sa.train(tiny_args(total_timesteps=50, learning_starts=50, shrink_perturb=False, shrink_perturb_interval=10))
+    out = sa.train(tiny_args(total_timesteps=50, learning_starts=49, shrink_perturb=False, shrink_perturb_interval=10))
     assert out["shrink_perturb_steps"] == []
 
 

@@ -100,7 +100,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
     capture_video: bool = False
-    """record the first episode of each evaluation to `videos/{run_name}` (headless, MUJOCO_GL=egl)"""
+    """record the first episode of each evaluation as `videos/{run_name}/eval_{step}.mp4` (uploaded to W&B with --track; headless: MUJOCO_GL=egl)"""
     progress_bar: bool = True
     """show a progress bar (only when stdout is a terminal)"""
 
@@ -477,8 +477,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     `explicit`: the flags named on the command line (None: every field of `args` counts as given)."""
     args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
     env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
-    eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video,
-                        os.path.join("videos", os.path.basename(run_dir)), args.max_episode_steps)
+    eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, args.max_episode_steps)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     resolved = suite_defaults(args, act_dim)
     learning_starts = resolved["learning_starts"]
@@ -541,8 +540,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             if args.dormant_interval and global_step % args.dormant_interval == 0:
                 log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
+                frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent.actor, eval_env, args.eval_episodes,
-                                                    args.seed + 10_000 + global_step), global_step)
+                                                    args.seed + 10_000 + global_step, frames), global_step, frames)
 
             # SR-SAC: the full reset, after this step's measurements (as SR-SAC's code evaluates first)
             if reset_is_due(args, updates_since_reset, global_step):
@@ -573,13 +573,15 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             "resolved": resolved, "run_dir": run_dir, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
 
 
-def evaluate(actor: Actor, env, num_episodes: int, seed: int) -> list:
-    """Returns of `num_episodes` episodes with the policy's mean action."""
+def evaluate(actor: Actor, env, num_episodes: int, seed: int, frames: Optional[list] = None) -> list:
+    """Returns of `num_episodes` episodes with the policy's mean action (the first one's frames into `frames`)."""
     returns = []
     for episode in range(num_episodes):
         obs, _ = env.reset(seed=seed + episode)
         done, episodic_return = False, 0.0
         while not done:
+            if frames is not None and episode == 0:
+                frames.append(env.render())
             obs, reward, terminated, truncated, _ = env.step(actor.act(obs, deterministic=True))
             episodic_return += float(reward)
             done = terminated or truncated
@@ -654,8 +656,7 @@ def configure_rendering(capture_video: bool) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl" if capture_video else "disable")
 
 
-def make_env(env_id: str, seed: int, capture_video: bool = False, video_folder: str = "videos",
-             max_episode_steps: Optional[int] = None):
+def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_steps: Optional[int] = None):
     """One environment (no vector env: a single env has no autoreset step to keep out of the buffer)."""
     render_mode = "rgb_array" if capture_video else None
     task = dmc_task(env_id)
@@ -667,8 +668,6 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, video_folder: 
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_episode_steps)
     if not isinstance(env.action_space, gym.spaces.Box):
         raise ValueError(f"--env-id {env_id!r} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
-    if capture_video:
-        env = gym.wrappers.RecordVideo(env, video_folder, episode_trigger=lambda episode: True, disable_logger=True)
     env.action_space.seed(seed)
     return env
 
@@ -840,6 +839,7 @@ class stop_signals:
 # Logging: TensorBoard (W&B with --track), the progress bar, SPS
 # ---------------------------------------------------------------------------------------------
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
+VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
 def hyperparameter_table(values: dict) -> str:
@@ -870,6 +870,7 @@ class RunLog:
         self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
                              disable=None if args.progress_bar else True, file=sys.stdout)
         self.lines = bool(self.progress.disable)  # no bar: print lines instead
+        self.run_name, self.track = os.path.basename(run_dir), args.track
         self.postfix = {}
         self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
         self.started, self.last_episode_line = time.time(), -math.inf
@@ -924,14 +925,29 @@ class RunLog:
         self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
         self.show(SPS=f"{sps:g}")
 
-    def evaluation(self, returns: list, step: int) -> float:
+    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.show(eval=f"{mean:.1f}")
         if self.lines:
             print(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
                   f"SPS={self.sps(step):g}", flush=True)
+        if frames:
+            self.video(frames, step)
         return mean
+
+    def video(self, frames: list, step: int) -> None:
+        """--capture-video: the first episode of an evaluation as videos/{run_name}/eval_{step}.mp4,
+        uploaded to W&B with --track."""
+        from moviepy import ImageSequenceClip
+
+        path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
+        if self.track:
+            import wandb
+
+            wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
 
     def checkpoint(self, path: str, step: int) -> None:
         self.show(checkpoint=step)

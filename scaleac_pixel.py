@@ -145,7 +145,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
     capture_video: bool = False
-    """record the first episode of each evaluation to `videos/{run_name}`"""
+    """record the first episode of each evaluation as `videos/{run_name}/eval_{step}.mp4` (uploaded to W&B with --track)"""
     progress_bar: bool = True
     """show a progress bar (only when stdout is a terminal)"""
 
@@ -745,9 +745,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             if measurable and global_step % args.dormant_interval == 0:
                 log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
-                video = video_path(args, run_dir, global_step)
-                last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, video),
-                                           global_step)
+                frames = [] if args.capture_video else None  # the first episode, for --capture-video
+                last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
+                                           global_step, frames)
                 log.scalars({"eval/episodic_return_by_frame": last_eval}, frames_done)
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
@@ -777,9 +777,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             "schedule": schedule}
 
 
-def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, video_path: Optional[str] = None) -> list:
-    """Returns of `eval_episodes` episodes with the noiseless action mu(s)."""
-    returns, frames = [], []
+def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, frames: Optional[list] = None) -> list:
+    """Returns of `eval_episodes` episodes with the noiseless action mu(s) (the first one's frames into `frames`)."""
+    returns = []
     for episode in range(args.eval_episodes):
         stack = FrameStack(args.frame_stack)
         frame, _ = env.reset(seed=seed + episode)
@@ -789,14 +789,10 @@ def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, vi
                 obs_t = torch.as_tensor(obs, device=agent.device).unsqueeze(0).float()
                 action = agent.actor(agent.encoder(obs_t))[0].cpu().numpy()
             frame, reward, terminated, truncated, _ = env.step(action)
-            if video_path is not None and episode == 0:
+            if frames is not None and episode == 0:
                 frames.append(frame.transpose(1, 2, 0))
             obs, episodic_return, done = stack.step(frame), episodic_return + reward, terminated or truncated
         returns.append(episodic_return)
-    if frames:
-        from moviepy import ImageSequenceClip
-
-        ImageSequenceClip(frames, fps=env.metadata["render_fps"]).write_videofile(video_path, logger=None)
     return returns
 
 
@@ -1000,14 +996,6 @@ def configure_rendering(capture_video: bool) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-def video_path(args: Args, run_dir: str, global_step: int) -> Optional[str]:
-    """`videos/{run_name}/eval_{step}.mp4` with --capture-video, else None."""
-    if not args.capture_video:
-        return None
-    os.makedirs(os.path.join("videos", os.path.basename(run_dir)), exist_ok=True)
-    return os.path.join("videos", os.path.basename(run_dir), f"eval_{global_step}.mp4")
-
-
 # ---------------------------------------------------------------------------------------------
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
@@ -1079,6 +1067,7 @@ class stop_signals:
 # Logging: TensorBoard (W&B with --track), the progress bar, SPS
 # ---------------------------------------------------------------------------------------------
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
+VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
 def hyperparameter_table(values: dict) -> str:
@@ -1109,6 +1098,7 @@ class RunLog:
         self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
                              disable=None if args.progress_bar else True, file=sys.stdout)
         self.lines = bool(self.progress.disable)  # no bar: print lines instead
+        self.run_name, self.track = os.path.basename(run_dir), args.track
         self.postfix = {}
         self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
         self.started, self.last_episode_line = time.time(), -math.inf
@@ -1163,14 +1153,29 @@ class RunLog:
         self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
         self.show(SPS=f"{sps:g}")
 
-    def evaluation(self, returns: list, step: int) -> float:
+    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.show(eval=f"{mean:.1f}")
         if self.lines:
             print(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
                   f"SPS={self.sps(step):g}", flush=True)
+        if frames:
+            self.video(frames, step)
         return mean
+
+    def video(self, frames: list, step: int) -> None:
+        """--capture-video: the first episode of an evaluation as videos/{run_name}/eval_{step}.mp4,
+        uploaded to W&B with --track."""
+        from moviepy import ImageSequenceClip
+
+        path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
+        if self.track:
+            import wandb
+
+            wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
 
     def checkpoint(self, path: str, step: int) -> None:
         self.show(checkpoint=step)

@@ -321,7 +321,7 @@ def test_smoke_renders_real_frames(rendering, tmp_path):
                 "charts/episodic_return_by_frame"]:
         assert tag in scalars, tag
     assert scalars["eval/episodic_return_by_frame"][0][0] == 140  # 70 agent steps x action repeat 2
-    assert list((tmp_path / "videos").rglob("*.mp4"))
+    assert [p.name for p in (tmp_path / "videos").rglob("*.mp4")] == ["eval_70.mp4"]  # named by the env step
 
 
 @pytest.mark.slow

@@ -99,3 +99,32 @@ def test_a_failed_start_leaves_no_run_directory(script, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="would not start"):
         module.train(make_args())
     assert not os.path.exists(tmp_path / "runs")
+
+
+@pytest.mark.slow
+def test_capture_video_records_the_first_episode_of_each_evaluation_and_uploads_it(tmp_path, monkeypatch,
+                                                                                    rendering):
+    """--capture-video: one video per evaluation, of its first episode only, named by the env step;
+    with --track each is handed to W&B (a stand-in wandb module records the calls)."""
+    import importlib.machinery
+    import types
+
+    from moviepy import VideoFileClip
+
+    calls = []
+    fake = types.ModuleType("wandb")
+    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
+    fake.init = lambda **kwargs: calls.append(("init", kwargs["name"]))
+    fake.Video = lambda path, format: ("Video", path, format)
+    fake.log = lambda values, commit=True: calls.append(("log", values, commit))
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    episode_steps = 20
+    out = sac_rr.train(sac_args(total_timesteps=300, learning_starts=250, eval_interval=150, eval_episodes=2,
+                                max_episode_steps=episode_steps, capture_video=True, track=True))
+    run_name = os.path.basename(out["run_dir"])
+    videos = sorted((tmp_path / "videos" / run_name).iterdir())
+    assert [v.name for v in videos] == ["eval_150.mp4", "eval_300.mp4"]
+    with VideoFileClip(str(videos[0])) as clip:  # one episode of at most 20 steps at 30 fps, not both
+        assert 0 < clip.duration <= episode_steps / sac_rr.VIDEO_FPS + 0.1
+    uploads = [values["videos/eval"] for kind, *rest in calls if kind == "log" for values in rest[:1]]
+    assert uploads == [("Video", os.path.join("videos", run_name, f"eval_{step}.mp4"), "mp4") for step in (150, 300)]

@@ -1,0 +1,81 @@
+"""The docs cannot drift from the code: quoted code lines exist verbatim in the script their page
+documents, Python examples call what the scripts define, and no link leaves the repository."""
+import ast
+import glob
+import importlib
+import inspect
+import os
+import re
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+PAGES = {"sac_rr.md": "sac_rr.py", "scaleac_state.md": "scaleac_state.py", "scaleac_pixel.md": "scaleac_pixel.py"}
+DOCS = sorted(glob.glob(os.path.join(ROOT, "docs", "*.md"))) + [os.path.join(ROOT, "README.md")]
+
+
+def quoted_code(page_text: str) -> list:
+    """Inline code spans that quote a line of the script: with a `# ...` comment, a statement ending
+    in `:`, or a call `name(...)`. (Quotes of other codebases, e.g. DrQ-v2's actor loss, are none of these.)"""
+    spans = re.findall(r"`([^`\n]+)`", page_text)
+    return [s for s in spans if not s.startswith("--") and
+            ("# " in s or s.rstrip().endswith(":") or re.match(r"^[\w.]+\(", s))]
+
+
+def in_script(span: str, script_lines: list) -> bool:
+    """`span` on one line of the script, up to whitespace; `...` stands for anything."""
+    regex = ".*?".join(r"\s+".join(re.escape(word) for word in part.split()) for part in span.split("..."))
+    return any(re.search(regex, line) for line in script_lines)
+
+
+@pytest.mark.parametrize("page", list(PAGES))
+def test_quoted_code_lines_exist_in_the_script(page):
+    with open(os.path.join(ROOT, "docs", page)) as f:
+        spans = quoted_code(f.read())
+    with open(os.path.join(ROOT, PAGES[page])) as f:
+        lines = f.read().splitlines()
+    assert spans, "the page quotes no code: the check would be empty"
+    missing = [span for span in spans if not in_script(span, lines)]
+    assert not missing, f"docs/{page} quotes code that {PAGES[page]} does not have: {missing}"
+
+
+def test_the_check_catches_a_drifted_quote():
+    lines = ["        for n_rr in range(1, args.replay_ratio + 1):  # Line 5"]
+    assert in_script("for n_rr in range(1, args.replay_ratio + 1):  # Line 5", lines)
+    assert in_script("rb.add(...)", ["            rb.add(obs, action, reward)  # Line 4"])
+    assert not in_script("for n in range(1, args.replay_ratio + 1):  # Line 5", lines)
+
+
+def python_blocks():
+    for path in DOCS:
+        with open(path) as f:
+            for block in re.findall(r"```python\n(.*?)```", f.read(), re.S):
+                yield os.path.relpath(path, ROOT), block
+
+
+@pytest.mark.parametrize("path, block", list(python_blocks()))
+def test_python_examples_call_what_the_scripts_define(path, block):
+    """Every `module.function(..., keyword=...)` of an example names a function of the script and
+    keywords its signature has."""
+    tree = ast.parse(block)
+    modules = {alias.asname or alias.name: importlib.import_module(alias.name)
+               for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and \
+                isinstance(node.func.value, ast.Name) and node.func.value.id in modules:
+            module = modules[node.func.value.id]
+            assert hasattr(module, node.func.attr), f"{path}: {module.__name__}.{node.func.attr} does not exist"
+            parameters = inspect.signature(getattr(module, node.func.attr)).parameters
+            for keyword in node.keywords:
+                assert keyword.arg in parameters, f"{path}: {node.func.attr}() has no argument {keyword.arg!r}"
+
+
+@pytest.mark.parametrize("path", DOCS)
+def test_no_link_leaves_the_repository(path):
+    with open(path) as f:
+        text = f.read()
+    assert not re.search(r"https?://", text), f"{path} links outside the repository"
+    for target in re.findall(r"\]\(([^)#\s]+)", text):  # markdown links: a file of the repository
+        resolved = os.path.normpath(os.path.join(os.path.dirname(path), target))
+        assert resolved.startswith(ROOT + os.sep) and os.path.exists(resolved), f"{path}: broken link {target}"
+    assert not re.search(r"`(\.\./|shared/)", text), f"{path} cites a file outside the repository"

@@ -74,7 +74,8 @@ def test_python_examples_call_what_the_scripts_define(path, block):
 def test_no_link_leaves_the_repository(path):
     with open(path) as f:
         text = f.read()
-    assert not re.search(r"https?://", text), f"{path} links outside the repository"
+    prose = re.sub(r"`[^`\n]*`", "", re.sub(r"```.*?```", "", text, flags=re.S))  # commands may name an index
+    assert not re.search(r"https?://", prose), f"{path} links outside the repository"
     for target in re.findall(r"\]\(([^)#\s]+)", text):  # markdown links: a file of the repository
         resolved = os.path.normpath(os.path.join(os.path.dirname(path), target))
         assert resolved.startswith(ROOT + os.sep) and os.path.exists(resolved), f"{path}: broken link {target}"

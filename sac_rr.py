@@ -108,7 +108,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
-    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
+    """deterministic kernels (cuDNN, cuBLAS, torch's deterministic algorithms; ops without one warn): a CPU run repeats bit for bit, a GPU run as far as its kernels allow"""
     cuda: bool = True
     """use CUDA when it is available"""
     num_threads: int = 0
@@ -817,7 +817,12 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     np.random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = torch_deterministic
+    if torch_deterministic:  # deterministic cuBLAS needs a fixed workspace (else it warns on every call)
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
+    # without this, deterministic mode fills every new tensor, torch.empty too: the replay buffer's
+    # untouched pages and the CUDA graphs' outputs, all of which are written before they are read
+    torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 class stop_signals:
@@ -988,6 +993,22 @@ def agent_state(agent: SAC) -> dict:
             "initial_state": agent.initial_state}
 
 
+RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """Moments and step counts from a checkpoint, with this run's implementation flags: a run resumed
+    with --cudagraphs needs capturable Adam (step counts on the device) even from an eager checkpoint."""
+    flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, own in zip(optimizer.param_groups, flags):
+        group.update(own)
+        for param in group["params"]:
+            step = optimizer.state.get(param, {}).get("step")
+            if torch.is_tensor(step) and (group.get("capturable") or group.get("fused")):
+                optimizer.state[param]["step"] = step.to(device=param.device, dtype=torch.float32)
+
+
 def load_agent_state(agent: SAC, state: dict) -> None:
     agent.actor.load_state_dict(state["actor"])
     agent.qf.load_state_dict(state["qf"])
@@ -997,9 +1018,9 @@ def load_agent_state(agent: SAC, state: dict) -> None:
         for name, tensors in state["initial_state"].items():
             for mine, stored in zip(agent.initial_state[name], tensors):
                 mine.copy_(stored)
-    agent.q_optimizer.load_state_dict(state["q_optimizer"])
-    agent.actor_optimizer.load_state_dict(state["actor_optimizer"])
-    agent.alpha_optimizer.load_state_dict(state["alpha_optimizer"])
+    load_optimizer_state(agent.q_optimizer, state["q_optimizer"])
+    load_optimizer_state(agent.actor_optimizer, state["actor_optimizer"])
+    load_optimizer_state(agent.alpha_optimizer, state["alpha_optimizer"])
 
 
 BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
@@ -1008,7 +1029,7 @@ BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
 def buffer_state(rb: ReplayBuffer) -> dict:
     """The filled part only."""
     return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].clone() for k in BUFFER_FIELDS}}
+            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}  # straight to the host
 
 
 def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
@@ -1205,12 +1226,16 @@ class CudaGraphed:
     requires), then records it once as a CUDA graph and replays that graph from then on: one
     launch per update, no Python and no host synchronisation inside it. Every call is a real
     update; the capture itself runs nothing. Inputs are the fixed tensors the closure reads
-    (replay storage, parameters, optimizer state), which later code only changes in place."""
+    (replay storage, parameters, optimizer state), which later code only changes in place; when
+    `key()` changes (the pixel replay storage grew), the graph is dropped and `fn` warms up again
+    before a new capture (a compiled `fn` recompiles for the new shapes then, outside any capture)."""
 
-    def __init__(self, fn, warmup: int = 3):
-        self.fn, self.warmup, self.calls, self.graph, self.out = fn, warmup, 0, None, None
+    def __init__(self, fn, warmup: int = 3, key=lambda: 0):
+        self.fn, self.warmup, self.key, self.calls, self.graph, self.out, self.graph_key = fn, warmup, key, 0, None, None, None
 
     def __call__(self) -> dict:
+        if self.graph is not None and self.graph_key != self.key():
+            self.graph, self.out, self.calls = None, None, 0
         self.calls += 1
         if self.calls <= self.warmup:
             stream = torch.cuda.Stream()
@@ -1220,7 +1245,7 @@ class CudaGraphed:
             torch.cuda.current_stream().wait_stream(stream)
             return out
         if self.graph is None:
-            self.graph = torch.cuda.CUDAGraph()
+            self.graph, self.graph_key = torch.cuda.CUDAGraph(), self.key()
             with torch.cuda.graph(self.graph):
                 self.out = self.fn()
         self.graph.replay()

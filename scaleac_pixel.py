@@ -153,7 +153,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
-    """sets `torch.backends.cudnn.deterministic` and asks torch for deterministic kernels"""
+    """deterministic kernels (cuDNN, cuBLAS, torch's deterministic algorithms; ops without one warn): a CPU run repeats bit for bit, a GPU run as far as its kernels allow"""
     cuda: bool = True
     """use CUDA when it is available"""
     num_threads: int = 0
@@ -1045,7 +1045,12 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     np.random.seed(seed)
     torch.manual_seed(seed)
     torch.backends.cudnn.deterministic = torch_deterministic
+    if torch_deterministic:  # deterministic cuBLAS needs a fixed workspace (else it warns on every call)
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
+    # without this, deterministic mode fills every new tensor, torch.empty too: the replay buffer's
+    # untouched pages and the CUDA graphs' outputs, all of which are written before they are read
+    torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 class stop_signals:
@@ -1216,12 +1221,28 @@ def agent_state(agent: VisualScaleAC) -> dict:
             "initial_params": agent.initial_params, "fau_sum": agent.fau_sum.clone(), "fau_count": agent.fau_count}
 
 
+RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
+    """Moments and step counts from a checkpoint, with this run's implementation flags: a run resumed
+    with --cudagraphs needs capturable Adam (step counts on the device) even from an eager checkpoint."""
+    flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
+    optimizer.load_state_dict(state)
+    for group, own in zip(optimizer.param_groups, flags):
+        group.update(own)
+        for param in group["params"]:
+            step = optimizer.state.get(param, {}).get("step")
+            if torch.is_tensor(step) and (group.get("capturable") or group.get("fused")):
+                optimizer.state[param]["step"] = step.to(device=param.device, dtype=torch.float32)
+
+
 def load_agent_state(agent: VisualScaleAC, state: dict) -> None:
     for name, module in agent.networks().items():
         module.load_state_dict(state[name])
     agent.critic_target.load_state_dict(state["critic_target"])
     for name, opt in agent.optimizers().items():
-        opt.load_state_dict(state[f"{name}_optimizer"])
+        load_optimizer_state(opt, state[f"{name}_optimizer"])
     with torch.no_grad():
         for name, tensors in state["initial_params"].items():
             for mine, stored in zip(agent.initial_params[name], tensors):
@@ -1236,7 +1257,7 @@ BUFFER_FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends",
 def buffer_state(rb: FrameReplayBuffer) -> dict:
     """The filled part only."""
     return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].clone() for k in BUFFER_FIELDS}}
+            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}  # straight to the host
 
 
 def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
@@ -1455,13 +1476,17 @@ class CudaGraphed:
     """Runs `fn` eagerly for its first `warmup` calls (on a side stream, as CUDA graph capture
     requires), then records it once as a CUDA graph and replays that graph from then on: one
     launch per update, no Python and no host synchronisation inside it. Every call is a real
-    update; the capture itself runs nothing. When `key()` changes (the replay storage grew), the
-    graph is recorded again over the new tensors."""
+    update; the capture itself runs nothing. Inputs are the fixed tensors the closure reads
+    (replay storage, parameters, optimizer state), which later code only changes in place; when
+    `key()` changes (the pixel replay storage grew), the graph is dropped and `fn` warms up again
+    before a new capture (a compiled `fn` recompiles for the new shapes then, outside any capture)."""
 
     def __init__(self, fn, warmup: int = 3, key=lambda: 0):
         self.fn, self.warmup, self.key, self.calls, self.graph, self.out, self.graph_key = fn, warmup, key, 0, None, None, None
 
     def __call__(self) -> dict:
+        if self.graph is not None and self.graph_key != self.key():
+            self.graph, self.out, self.calls = None, None, 0
         self.calls += 1
         if self.calls <= self.warmup:
             stream = torch.cuda.Stream()
@@ -1470,7 +1495,7 @@ class CudaGraphed:
                 out = self.fn()
             torch.cuda.current_stream().wait_stream(stream)
             return out
-        if self.graph is None or self.graph_key != self.key():
+        if self.graph is None:
             self.graph, self.graph_key = torch.cuda.CUDAGraph(), self.key()
             with torch.cuda.graph(self.graph):
                 self.out = self.fn()

@@ -375,7 +375,8 @@ def run_throughput(threads):
     raw = steps / (time.perf_counter() - start)
     common = dict(env_id="Hopper-v5", eval_interval=0, dormant_interval=0, progress_bar=False, num_threads=threads)
     start = time.perf_counter()
-    sac_rr.train(sac_rr.Args(total_timesteps=steps, learning_starts=steps, **common), run_dir=tempfile.mkdtemp())
+    # the loop without updates (a run must make one: its last step does; ~6 ms of the whole)
+    sac_rr.train(sac_rr.Args(total_timesteps=steps, learning_starts=steps - 1, **common), run_dir=tempfile.mkdtemp())
     loop = steps / (time.perf_counter() - start)
     learning = 1500
     start = time.perf_counter()
@@ -566,17 +567,6 @@ def main():
     windows, window_updates = (2, 20) if opts.quick else (opts.windows, opts.window_updates)
 
     bound = matmul_rate()
-    configs = []
-    sizes = {"Hopper": SIZES["Hopper"]} if opts.quick else SIZES
-    for size_name, (obs_dim, act_dim) in sizes.items():
-        for t_theta in (20, 1):
-            configs.append((f"scaleac_state {size_name} ({obs_dim}, {act_dim}) T_theta={t_theta}",
-                            *make_scaleac(obs_dim, act_dim, t_theta), make_plain(obs_dim, act_dim, 10, t_theta)))
-    for size_name in (["Hopper"] if opts.quick else ["Hopper", "Humanoid"]):
-        obs_dim, act_dim = SIZES[size_name]
-        configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", *make_sac(obs_dim, act_dim),
-                        make_plain(obs_dim, act_dim, 2, 1, min_policy=True)))
-
     # ours runs as the scripts run it (their allocator setting), the plain reference with glibc's defaults
     tuned, default = True, False  # keep_freed of a side's worker process
     configs = []

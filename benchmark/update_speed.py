@@ -550,6 +550,20 @@ def progress(row, start):
 SIZES = {"Hopper": (11, 3), "Humanoid": (348, 17), "dog": (223, 38)}
 
 
+def print_table(rows, bound, threads):
+    where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"{threads} threads"
+    print(f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; torch {torch.__version__}, "
+          f"{where}; fp32 matmul bound {bound:.0f} GFLOP/s (best of six 0.5 s windows of a square matmul, in this run)\n")
+    print("| update (batch 256) | ours upd/s | plain upd/s | ratio (median, min-max) | GFLOP/update | share of bound "
+          "| page faults/update (ours, plain) | disturbed windows |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        rate = (lambda x: f"{x:.2f}" if x < 10 else f"{x:.0f}")  # noqa: E731
+        print(f"| {r['name']} | {rate(r['fast'])} | {rate(r['plain'])} | {r['ratio']:.2f}x ({r['ratio_min']:.2f}-{r['ratio_max']:.2f}) "
+              f"| {r['gflop']:.3f} | {100 * r['bound']:.0f}% | {r['faults'][0]:.0f}, {r['faults'][1]:.0f} "
+              f"| {r['disturbed']}/{2 * r['windows']} |")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (2 = this machine's cores)")
@@ -558,6 +572,9 @@ def main():
     parser.add_argument("--quick", action="store_true", help="2 windows of 20 updates, Hopper sizes only")
     parser.add_argument("--no-compile", action="store_true", help="skip the rows with --compile (each compile takes ~1 min)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda; on cuda, --cudagraphs rows come first")
+    parser.add_argument("--only", nargs="+", metavar="TEXT",
+                        help="only the rows whose name contains one of these (e.g. cudagraphs scaleac_pixel); "
+                             "skips the run-throughput and checkpoint-size extras")
     opts = parser.parse_args()
     global DEVICE
     DEVICE = torch.device(opts.device)
@@ -609,35 +626,32 @@ def main():
                                                     extra={"cudagraphs": True, "compile": True})),
                             (default, "plain", plain_hopper)))
 
-    rows = []
-    start = time.time()
-    for name, ours, plain, *same_process in configs:
-        rows.append(bench(name, ours, plain, windows, window_updates, bound, opts.threads, *same_process))
-        progress(rows[-1], start)
-    pixel_updates = 1 if opts.quick else (3 if DEVICE.type == "cpu" else 30)  # ~1 s a pixel update on 2 CPU cores
-    pixel = bench("scaleac_pixel N=10 (batch 256, T_theta=1)", (tuned, "pixel", {}), (default, "plain_pixel", {}),
-                  2 if opts.quick else 3, pixel_updates, bound, opts.threads)
-    rows.append(pixel)
-    progress(pixel, start)
+    pixel_windows, pixel_updates = (2, 1) if opts.quick else (3, 3 if DEVICE.type == "cpu" else 30)  # ~1 s an update on 2 CPU cores
+    pixel_name = "scaleac_pixel N=10 (batch 256, T_theta=1)"
+    configs.append((pixel_name, (tuned, "pixel", {}), (default, "plain_pixel", {}), False, pixel_windows, pixel_updates))
     if DEVICE.type == "cpu":  # the code's share of the pixel ratio: both sides under the scripts' settings
-        rows.append(bench("scaleac_pixel N=10, both sides with keep_freed_cpu_memory and updates_on_the_heap (one process)",
-                          (tuned, "pixel", {}), (tuned, "plain_pixel", {"on_heap": True}), 2 if opts.quick else 3,
-                          pixel_updates, bound, opts.threads, same_process=True))
+        configs.append(("scaleac_pixel N=10, both sides with keep_freed_cpu_memory and updates_on_the_heap (one process)",
+                        (tuned, "pixel", {}), (tuned, "plain_pixel", {"on_heap": True}), True, pixel_windows,
+                        pixel_updates))
+    configs.sort(key=lambda config: "--compile" in config[0])  # compiling takes minutes: those rows last
+    if opts.only:
+        configs = [c for c in configs if any(text in c[0] for text in opts.only)]
+
+    rows, pixel = [], None
+    start = time.time()
+    for name, ours, plain, *rest in configs:
+        same_process, (row_windows, row_updates) = bool(rest and rest[0]), rest[1:] or (windows, window_updates)
+        rows.append(bench(name, ours, plain, row_windows, row_updates, bound, opts.threads, same_process))
         progress(rows[-1], start)
+        pixel = rows[-1] if name == pixel_name else pixel
+    if opts.only:
+        print_table(rows, bound, opts.threads)
+        print(f"\n(total {time.time() - start:.0f}s)")
+        return
     raw, loop, whole, learning = run_throughput(opts.threads)
     print(f"  done: run throughput ({time.time() - start:.0f}s)", file=sys.stderr)
 
-    where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"{opts.threads} threads"
-    print(f"\nMachine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores; torch {torch.__version__}, "
-          f"{where}; fp32 matmul bound {bound:.0f} GFLOP/s (best of six 0.5 s windows of a square matmul, in this run)\n")
-    print("| update (batch 256) | ours upd/s | plain upd/s | ratio (median, min-max) | GFLOP/update | share of bound "
-          "| page faults/update (ours, plain) | disturbed windows |")
-    print("|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        rate = (lambda x: f"{x:.2f}" if x < 10 else f"{x:.0f}")  # noqa: E731
-        print(f"| {r['name']} | {rate(r['fast'])} | {rate(r['plain'])} | {r['ratio']:.2f}x ({r['ratio_min']:.2f}-{r['ratio_max']:.2f}) "
-              f"| {r['gflop']:.3f} | {100 * r['bound']:.0f}% | {r['faults'][0]:.0f}, {r['faults'][1]:.0f} "
-              f"| {r['disturbed']}/{2 * r['windows']} |")
+    print_table(rows, bound, opts.threads)
     print(f"\nsac_rr.py Hopper-v5, replay ratio 1 (env steps/s): raw env.step {raw:.0f}; the training loop with no "
           f"updates {loop:.0f} ({100 * loop / raw:.0f}% of raw); a whole run (1000 random + {learning} learning steps) {whole:.0f}")
     frame_bytes = 3 * 84 * 84

@@ -80,16 +80,20 @@ def sac_step():
     return agent, sac_rr.make_update_step(agent, rb, args)
 
 
-def pixel_step():
+def pixel_step(initial_capacity=16_384):
     torch.manual_seed(0)
+    # deterministic cuDNN: the eager replay of the same update must agree to the tolerance below,
+    # which a non-deterministic convolution backward can exceed after an Adam step
+    torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
     args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True)
     agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA, px.task_defaults(args))
-    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, CUDA), act_dim=2)
-    return agent, px.make_update_step(agent, rb, args, with_actor=True)
+    rb = px.FrameReplayBuffer(2000, (3, 32, 32), 2, 3, 3, 0.99, CUDA, initial_capacity=initial_capacity)
+    fill_pixel_buffer(rb, act_dim=2)
+    return agent, px.make_update_step(agent, rb, args, with_actor=True), rb
 
 
 BUILDS = {"scaleac_state critic": lambda: scaleac_step(False), "scaleac_state critic+actor": lambda: scaleac_step(True),
-          "sac_rr": sac_step, "scaleac_pixel": pixel_step}
+          "sac_rr": sac_step, "scaleac_pixel": lambda: pixel_step()[:2]}
 
 
 @pytest.mark.parametrize("name", list(BUILDS))
@@ -109,3 +113,28 @@ def test_short_cudagraphs_runs(tmp_path):
     assert out["num_updates"] == 2 * 300
     out = sa.train(sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
     assert out["critic_updates"] == 4 * 300
+
+
+def test_pixel_graph_is_recorded_again_after_the_storage_grows():
+    """The replay storage doubles while graphs replay: the wrapper drops the graph, warms up on the
+    new tensors and records again; replays then still match eager updates."""
+    agent, step, rb = pixel_step(initial_capacity=128)
+    check_replays_match_eager(agent, step)
+    version = rb.version
+    fill_pixel_buffer(rb, act_dim=2, steps=200, seed=1)  # past 128 slots: reallocated
+    assert rb.version != version
+    check_replays_match_eager(agent, step)
+
+
+def test_resume_with_cudagraphs_from_an_eager_checkpoint(tmp_path):
+    """A run checkpointed without --cudagraphs continues with it: the optimizers are made capturable
+    again after loading (the checkpoint's param groups say capturable=False)."""
+    common = dict(env_id="InvertedPendulum-v5", learning_starts=300, batch_size=64, eval_interval=0,
+                  dormant_interval=0, progress_bar=False, log_interval=100)
+    for module, name in ((sac_rr, "sac"), (sa, "scaleac")):
+        first = module.train(module.Args(total_timesteps=400, **common), run_dir=str(tmp_path / name))
+        resumed = module.train(module.Args(total_timesteps=500, resume=first["checkpoint_path"], cudagraphs=True,
+                                           **common))
+        optimizers = [resumed["agent"].q_optimizer, resumed["agent"].actor_optimizer]
+        assert all(group["capturable"] for opt in optimizers for group in opt.param_groups)
+

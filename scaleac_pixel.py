@@ -536,6 +536,12 @@ class VisualScaleAC:
     def networks(self) -> dict:
         return {"encoder": self.encoder, "critic": self.critic, "actor": self.actor}
 
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Line 3: a = mu(s) + Gaussian noise of the scheduled std (unclipped, as DrQ-v2 acts)."""
+        obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0).float()
+        return sample_action(self.actor(self.encoder(obs_t)), self.std, None)[0].cpu().numpy()
+
     def critic_target_value(self, next_h, data, members, noise=None) -> torch.Tensor:
         """Eq. (13), Line 9: y = R_n + gamma^k (min_{i in M} Qbar_i(s', mu(s') + clipped noise)),
         with DrQ-v2's n-step return R_n and discount (0 after a termination)."""
@@ -659,8 +665,8 @@ class UpdateSchedule:
 # Training: Algorithm 2
 # ---------------------------------------------------------------------------------------------
 def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
-    """Runs (or resumes) one training run (Algorithm 2). Returns the agent, buffer and counters
-    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
+    """Runs (or resumes) one run of Algorithm 2. Returns the agent, buffer and counters (for the
+    tests). `explicit`: the flags named on the command line (None: all of `args`)."""
     args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
     resolved = task_defaults(args)
     env, eval_env = make_env(args, args.seed), make_env(args, args.seed + 10_000)
@@ -702,12 +708,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             frames_done = global_step * args.action_repeat
             agent.std.fill_(std_schedule(global_step, resolved["std_schedule_steps"]))
             # Line 3: a_t = mu(s_t) + noise of the scheduled std (uniform random during the seed frames)
-            if global_step <= args.learning_starts:
-                action = env.action_space.sample()
-            else:
-                with torch.no_grad():
-                    obs_t = torch.as_tensor(obs, device=device).unsqueeze(0).float()
-                    action = sample_action(agent.actor(agent.encoder(obs_t)), agent.std, None)[0].cpu().numpy()
+            action = env.action_space.sample() if global_step <= args.learning_starts else agent.act(obs)
             frame, reward, terminated, truncated, _ = env.step(action)
             episodic_return, episodic_length = episodic_return + reward, episodic_length + 1
             rb.add(action, reward, terminated, truncated, frame)  # Line 4: the new frame, stored once

@@ -84,3 +84,11 @@ def test_sac_update_equals_plain_sac():
         agent.update_actor(data, policy_noise)
         plain.update(data, True, [0, 1], target_noise, policy_noise)
         assert_same(agent, plain)
+
+
+@pytest.mark.slow
+def test_the_benchmarks_run_throughput_row_runs():
+    """benchmark/update_speed.py's whole-run row drives sac_rr.train as a user would (it broke once
+    when a run without updates became bad input)."""
+    raw, loop, whole, learning = update_speed.run_throughput(threads=1)
+    assert raw > loop > whole > 0 and learning == 1500

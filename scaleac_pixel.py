@@ -647,9 +647,10 @@ class UpdateSchedule:
         if self.args.adaptive_rr and self.last_fau is None and agent.fau_count > 0:
             self.last_fau = agent.fau_sum.item() / agent.fau_count
 
-    def on_episode_end(self, episode: int, agent: VisualScaleAC, global_step: int) -> None:
+    def on_episode_end(self, episode: int, agent: VisualScaleAC, global_step: int) -> bool:
+        """Adaptive RR's check at an episode end; True when it switches the ratio now."""
         if not self.args.adaptive_rr or self.switched_at is not None:
-            return
+            return False
         check = self.args.adaptive_rr_check_episodes
         if episode % check == 0 and agent.fau_count > 0 and self.last_fau is not None:
             fau = agent.fau_sum.item() / agent.fau_count  # mean over the episode before the check
@@ -659,6 +660,7 @@ class UpdateSchedule:
         if episode % check == 0 or (episode + 1) % check == 0:  # the next window starts now
             agent.fau_sum.zero_()
             agent.fau_count = 0
+        return self.switched_at == global_step
 
 
 # ---------------------------------------------------------------------------------------------
@@ -696,9 +698,8 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             needs_reset=True), schedule=schedule_state(schedule))
         log.checkpoint(checkpoints.path, global_step)
 
-    stack, stats = FrameStack(args.frame_stack), {}
     with log, stop_signals() as stop:
-        needs_reset = True
+        needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
         for global_step in range(global_step + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
             if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
                 frame, _ = env.reset(seed=args.seed if global_step == 1 else None)
@@ -717,8 +718,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 episode += 1
                 log.episode(episodic_return, episodic_length, global_step)
                 log.scalars({"charts/episodic_return_by_frame": episodic_return}, frames_done)
-                schedule.on_episode_end(episode, agent, global_step)  # Adaptive RR's check
-                if schedule.switched_at == global_step:
+                if schedule.on_episode_end(episode, agent, global_step):  # Adaptive RR switched its ratio now
                     log.scalars({"charts/adaptive_rr_switch_step": global_step,
                                  "charts/adaptive_rr_switch_frame": frames_done}, global_step)
 
@@ -772,10 +772,9 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
         log.finish(global_step, last_eval)
-    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
-            "shrink_perturb_steps": shrink_perturb_steps, "adaptive_rr_switch": schedule.switched_at,
-            "resolved": resolved, "run_dir": run_dir, "last_eval": last_eval, "checkpoint_path": checkpoints.path,
-            "schedule": schedule}
+    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates, "schedule": schedule,
+            "shrink_perturb_steps": shrink_perturb_steps, "adaptive_rr_switch": schedule.switched_at, "run_dir": run_dir,
+            "resolved": resolved, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
 
 
 def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, frames: Optional[list] = None) -> list:

@@ -589,6 +589,21 @@ class VisualScaleAC:
         self.critic.requires_grad_(True)
         return {"actor_loss": actor_loss.detach()}
 
+    def update(self, rb: "FrameReplayBuffer", with_actor: bool) -> dict:
+        """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides)."""
+        data = rb.sample(self.resolved["batch_size"])  # Line 6: stacks and n-step returns rebuilt here
+        obs, next_obs = data["obs"].float(), data["next_obs"].float()
+        if self.args.augmentation:  # Line 7: independent random shifts of obs and next obs
+            obs, next_obs = random_shift(obs), random_shift(next_obs)
+        h = self.encoder(obs)
+        with torch.no_grad():
+            next_h = self.encoder(next_obs)
+        stats = self.update_critic(h, next_h, data)  # Lines 8-11
+        self.update_target()  # Line 12
+        if with_actor:
+            stats.update(self.update_actor(h))  # Line 15, Eq. (15)
+        return stats
+
     def shrink_perturb(self, networks: str) -> None:
         """Line 19: Eq. (6)-(7) on the chosen networks (Appendix A: the encoder as the critic)."""
         alpha = self.args.shrink_perturb_alpha
@@ -1448,22 +1463,11 @@ def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpo
 # Speed: one update as one function (--compile, --cudagraphs); the CPU allocator
 # ---------------------------------------------------------------------------------------------
 def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, with_actor: bool):
-    """One gradient update, Lines 6-12 (and 15 when `with_actor`), as one function of no
-    arguments, so that it can be compiled or captured as a CUDA graph whole."""
+    """`agent.update` (Lines 6-15) as one function of no arguments, so that it can be compiled or
+    captured as a CUDA graph whole."""
 
     def update_step() -> dict:
-        data = rb.sample(agent.resolved["batch_size"])  # Line 6: stacks and n-step returns rebuilt here
-        obs, next_obs = data["obs"].float(), data["next_obs"].float()
-        if args.augmentation:  # Line 7: independent random shifts of obs and next obs
-            obs, next_obs = random_shift(obs), random_shift(next_obs)
-        h = agent.encoder(obs)
-        with torch.no_grad():
-            next_h = agent.encoder(next_obs)
-        stats = agent.update_critic(h, next_h, data)  # Lines 8-11
-        agent.update_target()  # Line 12
-        if with_actor:
-            stats.update(agent.update_actor(h))  # Line 15, Eq. (15)
-        return stats
+        return agent.update(rb, with_actor)
 
     if args.compile:
         update_step = torch.compile(update_step)

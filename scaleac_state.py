@@ -466,6 +466,17 @@ class ScaleAC:
             stats["alpha_loss"] = alpha_loss.detach()
         return stats
 
+    def update(self, rb: "ReplayBuffer", with_actor: bool) -> dict:
+        """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides)."""
+        data = rb.sample(self.args.batch_size)  # Line 6
+        if self.args.amplitude_scaling:
+            data = random_amplitude_scaling(data, self.args.ras_low, self.args.ras_high)  # Line 7, Eq. (8)
+        stats = self.update_critic(data)  # Lines 8-11
+        self.update_target()  # Line 12
+        if with_actor:
+            stats.update(self.update_actor(data))  # Line 15, Eq. (11)
+        return stats
+
     def shrink_perturb(self, networks: str) -> None:
         """Line 19: Eq. (6) on the actor and/or Eq. (7) on the critics, towards theta_0 / phi_0."""
         alpha = self.args.shrink_perturb_alpha
@@ -1235,18 +1246,11 @@ def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpo
 # Speed: one update as one function (--compile, --cudagraphs); the CPU allocator
 # ---------------------------------------------------------------------------------------------
 def make_update_step(agent: ScaleAC, rb: ReplayBuffer, args: Args, with_actor: bool):
-    """One gradient update, Lines 6-12 (and 15 when `with_actor`), as one function of no
-    arguments, so that it can be compiled or captured as a CUDA graph whole."""
+    """`agent.update` (Lines 6-15) as one function of no arguments, so that it can be compiled or
+    captured as a CUDA graph whole."""
 
     def update_step() -> dict:
-        data = rb.sample(args.batch_size)  # Line 6
-        if args.amplitude_scaling:
-            data = random_amplitude_scaling(data, args.ras_low, args.ras_high)  # Line 7, Eq. (8)
-        stats = agent.update_critic(data)  # Lines 8-11
-        agent.update_target()  # Line 12
-        if with_actor:
-            stats.update(agent.update_actor(data))  # Line 15, Eq. (11)
-        return stats
+        return agent.update(rb, with_actor)
 
     if args.compile:
         update_step = torch.compile(update_step)

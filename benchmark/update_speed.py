@@ -374,6 +374,8 @@ def run_throughput(threads):
             env.reset()
     raw = steps / (time.perf_counter() - start)
     common = dict(env_id="Hopper-v5", eval_interval=0, dormant_interval=0, progress_bar=False, num_threads=threads)
+    # untimed first: a process's first run pays one-time costs (imports, the first update's setup)
+    sac_rr.train(sac_rr.Args(total_timesteps=300, learning_starts=299, **common), run_dir=tempfile.mkdtemp())
     start = time.perf_counter()
     # the loop without updates (a run must make one: its last step does; ~6 ms of the whole)
     sac_rr.train(sac_rr.Args(total_timesteps=steps, learning_starts=steps - 1, **common), run_dir=tempfile.mkdtemp())
@@ -574,7 +576,7 @@ def main():
     parser.add_argument("--device", default="cpu", help="cpu or cuda; on cuda, --cudagraphs rows come first")
     parser.add_argument("--only", nargs="+", metavar="TEXT",
                         help="only the rows whose name contains one of these (e.g. cudagraphs scaleac_pixel); "
-                             "skips the run-throughput and checkpoint-size extras")
+                             "the run-throughput and size lines only with `throughput` among them")
     opts = parser.parse_args()
     global DEVICE
     DEVICE = torch.device(opts.device)
@@ -644,7 +646,7 @@ def main():
         rows.append(bench(name, ours, plain, row_windows, row_updates, bound, opts.threads, same_process))
         progress(rows[-1], start)
         pixel = rows[-1] if name == pixel_name else pixel
-    if opts.only:
+    if opts.only and "throughput" not in opts.only:
         print_table(rows, bound, opts.threads)
         print(f"\n(total {time.time() - start:.0f}s)")
         return
@@ -654,13 +656,13 @@ def main():
     print_table(rows, bound, opts.threads)
     print(f"\nsac_rr.py Hopper-v5, replay ratio 1 (env steps/s): raw env.step {raw:.0f}; the training loop with no "
           f"updates {loop:.0f} ({100 * loop / raw:.0f}% of raw); a whole run (1000 random + {learning} learning steps) {whole:.0f}")
-    frame_bytes = 3 * 84 * 84
-    print(f"scaleac_pixel.py replay: {pixel['info']['bytes_per_slot']} bytes per stored transition (one 3x84x84 uint8 frame = "
-          f"{frame_bytes} bytes, + action, reward, flags; an episode of T steps takes T + 1 slots)")
-    print("\n| checkpoint (default flags) | agent part (bytes) | replay buffer (bytes per transition) |\n|---|---|---|")
-    for name, (fixed, per_transition) in checkpoint_fixed_bytes().items():
-        print(f"| {name} | {fixed:,} | {per_transition} |")
-    print(f"| scaleac_pixel (4 action dims) | {pixel['info']['agent_bytes']:,} | {pixel['info']['bytes_per_slot']} |")
+    if pixel is not None:  # sizes, from the measured rows' agents
+        print(f"scaleac_pixel.py replay: {pixel['info']['bytes_per_slot']} bytes per stored transition (one 3x84x84 uint8 "
+              f"frame = {3 * 84 * 84} bytes, + action, reward, flags; an episode of T steps takes T + 1 slots)")
+        print("\n| checkpoint (default flags) | agent part (bytes) | replay buffer (bytes per transition) |\n|---|---|---|")
+        for name, (fixed, per_transition) in checkpoint_fixed_bytes().items():
+            print(f"| {name} | {fixed:,} | {per_transition} |")
+        print(f"| scaleac_pixel (4 action dims) | {pixel['info']['agent_bytes']:,} | {pixel['info']['bytes_per_slot']} |")
     print(f"\n(total {time.time() - start:.0f}s)")
 
 

@@ -172,7 +172,7 @@ class Args:
     """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
 
     def __post_init__(self):
-        self.env_id = canonical_env_id(self.env_id)  # appendix: the Shimmy / CleanRL spelling of DMC tasks too
+        self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -537,10 +537,11 @@ class VisualScaleAC:
         return {"encoder": self.encoder, "critic": self.critic, "actor": self.actor}
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """Line 3: a = mu(s) + Gaussian noise of the scheduled std (unclipped, as DrQ-v2 acts)."""
-        obs_t = torch.as_tensor(obs, device=self.device).unsqueeze(0).float()
-        return sample_action(self.actor(self.encoder(obs_t)), self.std, None)[0].cpu().numpy()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """Line 3: a = mu(s) + Gaussian noise of the scheduled std (unclipped, as DrQ-v2 acts); mu(s)
+        itself when `deterministic` (evaluation)."""
+        mu = self.actor(self.encoder(torch.as_tensor(obs, device=self.device).unsqueeze(0).float()))
+        return (mu if deterministic else sample_action(mu, self.std, None))[0].cpu().numpy()
 
     def critic_target_value(self, next_h, data, members, noise=None) -> torch.Tensor:
         """Eq. (13), Line 9: y = R_n + gamma^k (min_{i in M} Qbar_i(s', mu(s') + clipped noise)),
@@ -800,10 +801,7 @@ def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, fr
         frame, _ = env.reset(seed=seed + episode)
         obs, done, episodic_return = stack.reset(frame), False, 0.0
         while not done:
-            with torch.no_grad():
-                obs_t = torch.as_tensor(obs, device=agent.device).unsqueeze(0).float()
-                action = agent.actor(agent.encoder(obs_t))[0].cpu().numpy()
-            frame, reward, terminated, truncated, _ = env.step(action)
+            frame, reward, terminated, truncated, _ = env.step(agent.act(obs, deterministic=True))
             if frames is not None and episode == 0:
                 frames.append(frame.transpose(1, 2, 0))
             obs, episodic_return, done = stack.step(frame), episodic_return + reward, terminated or truncated
@@ -1122,7 +1120,8 @@ class RunLog:
         self.postfix = {}
         self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
         self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""))
+        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""),
+                 with_bar=True)
 
     def __enter__(self):
         return self
@@ -1131,10 +1130,11 @@ class RunLog:
         self.progress.close()
         self.writer.close()
 
-    def say(self, line: str) -> None:
+    def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar; above the bar only when `with_bar`."""
         if self.lines:
             print(line, flush=True)
-        else:
+        elif with_bar:
             self.progress.write(line, file=sys.stdout)
 
     def show(self, **postfix) -> None:
@@ -1150,7 +1150,7 @@ class RunLog:
         self.show(episodic_return=f"{episodic_return:.1f}")
         if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
             self.last_episode_line = time.time()
-            print(f"global_step={step}, episodic_return={episodic_return:.1f}", flush=True)
+            self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
         """At every learning step; the first in this process starts the SPS clock and the bar's time
@@ -1177,9 +1177,8 @@ class RunLog:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.show(eval=f"{mean:.1f}")
-        if self.lines:
-            print(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                  f"SPS={self.sps(step):g}", flush=True)
+        self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
+                 f"SPS={self.sps(step):g}")
         if frames:
             self.video(frames, step)
         return mean
@@ -1199,13 +1198,12 @@ class RunLog:
 
     def checkpoint(self, path: str, step: int) -> None:
         self.show(checkpoint=step)
-        if self.lines:
-            print(f"global_step={step}, checkpoint written: {path}", flush=True)
+        self.say(f"global_step={step}, checkpoint written: {path}")
 
     def finish(self, step: int, last_eval: float) -> None:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
         self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
-                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}")
+                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
 
     def step(self) -> None:
         self.progress.update(1)

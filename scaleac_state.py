@@ -145,7 +145,7 @@ class Args:
     """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
 
     def __post_init__(self):
-        self.env_id = canonical_env_id(self.env_id)  # appendix: the Shimmy / CleanRL spelling of DMC tasks too
+        self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -917,7 +917,8 @@ class RunLog:
         self.postfix = {}
         self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
         self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""))
+        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""),
+                 with_bar=True)
 
     def __enter__(self):
         return self
@@ -926,10 +927,11 @@ class RunLog:
         self.progress.close()
         self.writer.close()
 
-    def say(self, line: str) -> None:
+    def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar; above the bar only when `with_bar`."""
         if self.lines:
             print(line, flush=True)
-        else:
+        elif with_bar:
             self.progress.write(line, file=sys.stdout)
 
     def show(self, **postfix) -> None:
@@ -945,7 +947,7 @@ class RunLog:
         self.show(episodic_return=f"{episodic_return:.1f}")
         if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
             self.last_episode_line = time.time()
-            print(f"global_step={step}, episodic_return={episodic_return:.1f}", flush=True)
+            self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
         """At every learning step; the first in this process starts the SPS clock and the bar's time
@@ -972,9 +974,8 @@ class RunLog:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.show(eval=f"{mean:.1f}")
-        if self.lines:
-            print(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                  f"SPS={self.sps(step):g}", flush=True)
+        self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
+                 f"SPS={self.sps(step):g}")
         if frames:
             self.video(frames, step)
         return mean
@@ -994,13 +995,12 @@ class RunLog:
 
     def checkpoint(self, path: str, step: int) -> None:
         self.show(checkpoint=step)
-        if self.lines:
-            print(f"global_step={step}, checkpoint written: {path}", flush=True)
+        self.say(f"global_step={step}, checkpoint written: {path}")
 
     def finish(self, step: int, last_eval: float) -> None:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
         self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
-                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}")
+                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
 
     def step(self) -> None:
         self.progress.update(1)
@@ -1325,8 +1325,9 @@ def load_model(path: str, device="cpu"):
 
 
 if __name__ == "__main__":
-    if fractional_replay_ratio(sys.argv[1:]):  # before tyro, whose message for it is a box of text
-        sys.exit(f"error: --replay-ratio must be an integer >= 1 here (got {fractional_replay_ratio(sys.argv[1:])!r}); "
+    fraction = fractional_replay_ratio(sys.argv[1:])  # before tyro, whose message for it is a box of text
+    if fraction is not None:
+        sys.exit(f"error: --replay-ratio must be an integer >= 1 here (got {fraction!r}); "
                  "fractional ratios (0.5 = one update every 2 env steps) are for scaleac_pixel.py")
     cli_args = tyro.cli(Args)
     configure_rendering(cli_args.capture_video)

@@ -685,9 +685,8 @@ class UpdateSchedule:
 def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
     """Runs (or resumes) one run of Algorithm 2. Returns the agent, buffer and counters (for the
     tests). `explicit`: the flags named on the command line (None: all of `args`)."""
-    args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
-    resolved = task_defaults(args)
-    env, eval_env = make_env(args, args.seed), make_env(args, args.seed + 10_000)
+    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
+    env, eval_env = (make_env(args, seed, resolved["camera_id"]) for seed in (args.seed, args.seed + 10_000))
     act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
     agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)  # Line 1
     # one slot per frame: T steps of an episode take T + 1 slots
@@ -867,12 +866,11 @@ class PixelDMCEnv(gym.Env):
         return self._frame(), reward, terminated, truncated, {}
 
 
-def make_env(args: Args, seed: int) -> PixelDMCEnv:
+def make_env(args: Args, seed: int, camera_id: int) -> PixelDMCEnv:
     """The env, with one test render: no working OpenGL is one clear error, not MuJoCo's crash."""
     domain, task = dmc_task(args.env_id)
     try:
-        env = PixelDMCEnv(domain, task, seed, args.action_repeat, task_defaults(args)["camera_id"],
-                          args.max_episode_steps)
+        env = PixelDMCEnv(domain, task, seed, args.action_repeat, camera_id, args.max_episode_steps)
         env.reset(seed=seed)
     except Exception as error:  # ImportError / RuntimeError / GL errors, depending on the backend
         raise rendering_error(error) from None
@@ -936,8 +934,9 @@ def dmc_task(env_id: str) -> Optional[tuple]:
     return (domain, task) if (domain, task) in suite.ALL_TASKS else None
 
 
-def validate_args(args: Args) -> None:
-    """Raise ValueError with a one-line message naming the offending flag."""
+def validate_args(args: Args) -> dict:
+    """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
+    resolved for the cross-flag checks: the run's only resolution of them."""
 
     def require(ok: bool, flag: str, allowed: str, value) -> None:
         if not ok:
@@ -1002,6 +1001,7 @@ def validate_args(args: Args) -> None:
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved["batch_size"])
     require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
             "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
+    return resolved
 
 
 def configure_rendering(capture_video: bool) -> None:
@@ -1013,14 +1013,14 @@ def configure_rendering(capture_video: bool) -> None:
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
 def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
-    """(args, run_dir, checkpoint or None, device): the flags checked (and, with --resume, merged
-    with the checkpoint's), the run directory made and writable, generators seeded."""
+    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (and, with
+    --resume, merged with the checkpoint's), the run directory made and writable, generators seeded."""
     checkpoint = None
     if args.resume:  # the flags are checked as the run will use them: merged with the checkpoint's
         checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
         args = resume_args(args, checkpoint["args"], explicit)
         run_dir = os.path.dirname(checkpoint["path"])
-    validate_args(args)
+    resolved = validate_args(args)
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     configure_rendering(args.capture_video)
@@ -1050,7 +1050,7 @@ def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
         keep_freed_cpu_memory()
-    return args, run_dir, checkpoint, device
+    return args, run_dir, checkpoint, device, resolved
 
 
 def seed_everything(seed: int, torch_deterministic: bool) -> None:
@@ -1557,7 +1557,8 @@ def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
 
 
 def load_model(path: str, device="cpu") -> "VisualScaleAC":
-    """A VisualScaleAC holding the networks of a `--save-model` file, for `evaluate(agent, make_env(args, seed), args, seed)`."""
+    """A VisualScaleAC holding the networks of a `--save-model` file, for
+    `evaluate(agent, make_env(agent.args, seed, agent.resolved["camera_id"]), agent.args, seed)`."""
     state = torch.load(path, map_location=device, weights_only=True)
     agent = VisualScaleAC(tuple(state["obs_shape"]), state["act_dim"], Args(**state["args"]), torch.device(device),
                           state["resolved"])

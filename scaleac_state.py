@@ -155,7 +155,7 @@ class Args:
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 
 
-def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
+def suite_defaults(args: Args) -> dict:
     """Appendix C's suite-dependent settings, and those of the codebase the paper ran each suite on
     (MuJoCo: REDQ's, DMC: SR-SAC's; Appendix B), resolved from the env id (explicit flags win)."""
     is_dmc = dmc_task(args.env_id) is not None
@@ -164,14 +164,18 @@ def suite_defaults(args: Args, act_dim: Optional[int] = None) -> dict:
     if networks == "auto":
         networks = "critic+actor" if is_dmc else "critic"
     interval = args.policy_update_interval or (1 if is_dmc else 20)
-    target_entropy = args.target_entropy
-    if target_entropy is None and act_dim is not None:
-        if is_dmc:
-            target_entropy = -act_dim / 2.0  # SR-SAC's DMC setting
-        else:
-            target_entropy = MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
     return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "policy_update_interval": interval,
-            "shrink_perturb_networks": networks, "target_entropy": target_entropy}
+            "shrink_perturb_networks": networks}
+
+
+def resolve_target_entropy(args: Args, act_dim: int) -> float:
+    """The temperature's entropy target, which needs |A| (known once the env is made): the flag, else
+    REDQ's MBPO values on MuJoCo (-|A| where it has none) and SR-SAC's -|A|/2 on DMC."""
+    if args.target_entropy is not None:
+        return args.target_entropy
+    if dmc_task(args.env_id) is not None:
+        return -act_dim / 2.0  # SR-SAC's DMC setting
+    return MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -513,11 +517,11 @@ class ScaleAC:
 def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
     """Runs (or resumes) one training run (Algorithm 1). Returns the agent, buffer and counters
     (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
-    args, run_dir, checkpoint, device = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
+    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
     env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
     eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, args.max_episode_steps)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    resolved = suite_defaults(args, act_dim)
+    resolved["target_entropy"] = resolve_target_entropy(args, act_dim)
     learning_starts, policy_update_interval = resolved["learning_starts"], resolved["policy_update_interval"]
     agent = ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device,
                     resolved["target_entropy"])  # Line 1
@@ -749,8 +753,9 @@ def fractional_replay_ratio(argv: list) -> Optional[str]:
     return None
 
 
-def validate_args(args: Args) -> None:
-    """Raise ValueError with a one-line message naming the offending flag."""
+def validate_args(args: Args) -> dict:
+    """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
+    resolved for the cross-flag checks: the run's only resolution of them."""
 
     def require(ok: bool, flag: str, allowed: str, value) -> None:
         if not ok:
@@ -796,7 +801,8 @@ def validate_args(args: Args) -> None:
     require(args.alpha_lr > 0, "--alpha-lr", "> 0", args.alpha_lr)
     check_env_id(args.env_id)
     # what the flags mean together, with the suite defaults resolved
-    learning_starts = suite_defaults(args)["learning_starts"]
+    resolved = suite_defaults(args)
+    learning_starts = resolved["learning_starts"]
     require(learning_starts < args.total_timesteps, "--learning-starts",
             f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", learning_starts)
     capacity = min(args.buffer_size, args.total_timesteps)
@@ -804,20 +810,21 @@ def validate_args(args: Args) -> None:
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", args.batch_size)
     require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
             "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
+    return resolved
 
 
 # ---------------------------------------------------------------------------------------------
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
 def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
-    """(args, run_dir, checkpoint or None, device): the flags checked (and, with --resume, merged
-    with the checkpoint's), the run directory made and writable, generators seeded."""
+    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (and, with
+    --resume, merged with the checkpoint's), the run directory made and writable, generators seeded."""
     checkpoint = None
     if args.resume:  # the flags are checked as the run will use them: merged with the checkpoint's
         checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
         args = resume_args(args, checkpoint["args"], explicit)
         run_dir = os.path.dirname(checkpoint["path"])
-    validate_args(args)
+    resolved = validate_args(args)
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
     configure_rendering(args.capture_video)
@@ -847,7 +854,7 @@ def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
         keep_freed_cpu_memory()
-    return args, run_dir, checkpoint, device
+    return args, run_dir, checkpoint, device, resolved
 
 
 def seed_everything(seed: int, torch_deterministic: bool) -> None:

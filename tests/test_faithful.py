@@ -157,7 +157,7 @@ def test_sr_sac_paper_preset_reset_points(learning_starts, expected):
     its step 10000 (9999 random steps), which --learning-starts 9999 reproduces: 30000, 55000, ..."""
     args = sac_rr.Args(env_id="humanoid-run", replay_ratio=128, reset_interval=2_560_000,
                        learning_starts=learning_starts)
-    first_update = sac_rr.suite_defaults(args, act_dim=21)["learning_starts"] + 1
+    first_update = sac_rr.suite_defaults(args)["learning_starts"] + 1
     since, resets = 0, []
     for step in range(first_update, 90_001):  # the loop's bookkeeping, step by step
         since += args.replay_ratio
@@ -192,15 +192,20 @@ def test_sac_policy_update_interval_follows_redq(monkeypatch):
 # ------------------------------------------------------------------------------------------
 # Suite defaults of the codebases the paper ran on
 # ------------------------------------------------------------------------------------------
+def suite_defaults_with_entropy(module, args, act_dim: int) -> dict:
+    return {**module.suite_defaults(args), "target_entropy": module.resolve_target_entropy(args, act_dim)}
+
+
 def test_suite_defaults_learning_starts_and_target_entropy():
     for module in (sac_rr, sa):
-        mujoco = module.suite_defaults(module.Args(env_id="Hopper-v5"), act_dim=3)
+        mujoco = suite_defaults_with_entropy(module, module.Args(env_id="Hopper-v5"), act_dim=3)
         assert (mujoco["learning_starts"], mujoco["target_entropy"]) == (5000, -1.0)  # REDQ's code
-        other = module.suite_defaults(module.Args(env_id="InvertedPendulum-v5"), act_dim=1)
+        other = suite_defaults_with_entropy(module, module.Args(env_id="InvertedPendulum-v5"), act_dim=1)
         assert other["target_entropy"] == -1.0  # -|A| where REDQ's table has no entry
-        dmc = module.suite_defaults(module.Args(env_id="humanoid-run"), act_dim=21)
+        dmc = suite_defaults_with_entropy(module, module.Args(env_id="humanoid-run"), act_dim=21)
         assert (dmc["suite"], dmc["learning_starts"], dmc["target_entropy"]) == ("dmc", 10_000, -10.5)  # SR-SAC's
-        given = module.suite_defaults(module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), 21)
+        given = suite_defaults_with_entropy(
+            module, module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), act_dim=21)
         assert (given["learning_starts"], given["target_entropy"]) == (7, -3.0)
     # the run uses them: a DMC run of 10001 steps makes 10000 random steps, then its first update
     out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=10_001, learning_starts=None,
@@ -212,6 +217,20 @@ def test_suite_defaults_learning_starts_and_target_entropy():
 # ------------------------------------------------------------------------------------------
 # DrQ-v2's per-task configuration
 # ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(SCRIPTS))
+def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering):
+    """Issue 12: every value resolved once. The check, the run and its logs use one resolution
+    (validate_args'), so a second call (e.g. one in train that could disagree with the check) fails."""
+    module = SCRIPTS[name]
+    resolver = "task_defaults" if module is px else "suite_defaults"
+    calls, real = [], getattr(module, resolver)
+    monkeypatch.setattr(module, resolver, lambda args: calls.append(args.env_id) or real(args))
+    args = pixel_args(total_timesteps=45) if module is px else state_args(module, total_timesteps=110)
+    out = module.train(args, run_dir=str(tmp_path / "run"))
+    expected = real(args)
+    assert len(calls) == 1 and {key: out["resolved"][key] for key in expected} == expected
+
+
 def test_drqv2_task_overrides_and_difficulty():
     walker = px.task_defaults(px.Args(env_id="walker-stand"))
     assert (walker["n_step"], walker["batch_size"], walker["difficulty"], walker["std_schedule_steps"]) == (
@@ -739,8 +758,8 @@ def test_pixel_loop_terminations_and_truncations(monkeypatch, rendering):
     monkeypatch.setattr(px.PixelDMCEnv, "terminate_every", 0, raising=False)
     original_make_env = px.make_env
 
-    def make_env(args, seed):
-        env = original_make_env(args, seed)
+    def make_env(args, seed, camera_id):
+        env = original_make_env(args, seed, camera_id)
         env.terminate_every = 12 if seed == args.seed else 0
         return env
 

@@ -11,9 +11,11 @@ import contextlib
 import ctypes
 import importlib.util
 import functools
+import io
 import math
 import os
 import random
+import re
 import signal
 import sys
 import time
@@ -934,6 +936,28 @@ def dmc_task(env_id: str) -> Optional[tuple]:
     return (domain, task) if (domain, task) in suite.ALL_TASKS else None
 
 
+def parse_args(argv: list) -> Args:
+    """The flags, read by tyro. A flag it cannot read (unknown, a value of the wrong type or not
+    among the choices) is a ValueError of one line naming it and what it takes, from tyro's box of
+    text: a title line, then sections between rules: what is wrong, the flag's usage, --help."""
+    box = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(box):
+            args = tyro.cli(Args, args=argv)
+    except SystemExit as exit_:
+        if not exit_.code:  # --help
+            raise
+        text = re.sub("[\u2502\u256d\u256e\u2570\u256f]", "", box.getvalue()).strip().split("\n", 1)[-1]
+        rule = "^[\\s\u2500-]*[\u2500-]{3,}[\\s\u2500-]*$"  # a line of '-' or '\u2500'
+        sections = [" ".join(part.split()) for part in re.split(rule, text, flags=re.M)]
+        sections = [part for part in sections if part and not part.startswith("For full helptext")] or ["bad flags"]
+        usage = re.search(r"--[\w-]+ \S+", sections[1]) if len(sections) > 1 else None
+        hint = f" ({'did you mean' if 'Perhaps' in sections[1] else 'usage:'} {usage.group(0)})" if usage else ""
+        raise ValueError(sections[0].split(" Got errors:")[0] + hint) from None
+    sys.stderr.write(box.getvalue())  # a successful parse's warnings, if tyro had any
+    return args
+
+
 def validate_args(args: Args) -> dict:
     """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
     resolved for the cross-flag checks: the run's only resolution of them."""
@@ -1020,10 +1044,10 @@ def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
         checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
         args = resume_args(args, checkpoint["args"], explicit)
         run_dir = os.path.dirname(checkpoint["path"])
+    configure_rendering(args.capture_video)  # for the flags the run uses, before the checks import dm_control
     resolved = validate_args(args)
     if args.num_threads:
         torch.set_num_threads(args.num_threads)
-    configure_rendering(args.capture_video)
     if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
         run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
         for k in range(2, 1000):
@@ -1568,9 +1592,8 @@ def load_model(path: str, device="cpu") -> "VisualScaleAC":
 
 
 if __name__ == "__main__":
-    cli_args = tyro.cli(Args)
     try:
-        train(cli_args, explicit=explicit_flags(sys.argv[1:]))
+        train(parse_args(sys.argv[1:]), explicit=explicit_flags(sys.argv[1:]))
     except (ValueError, CheckpointError, NonFiniteError) as error:
         sys.exit(f"error: {error}")
     except RuntimeError as error:

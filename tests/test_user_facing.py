@@ -65,6 +65,12 @@ def test_track_without_wandb_names_the_extra(script, monkeypatch):
     ("scaleac_state.py", ["--replay-ratio", "0.5"], ["--replay-ratio", "scaleac_pixel.py"]),
     ("sac_rr.py", ["--replay-ratio=0.25"], ["--replay-ratio", "scaleac_pixel.py"]),
     ("scaleac_pixel.py", ["--batch-size", "512", "--buffer-size", "100"], ["--batch-size", "100"]),
+    # what tyro cannot read, folded from its box of text into one line
+    ("sac_rr.py", ["--hidden-dim", "abc"], ["--hidden-dim", "'abc'", "INT"]),
+    ("scaleac_state.py", ["--shrink-perturb-networks", "foo"], ["--shrink-perturb-networks", "'critic+actor'"]),
+    ("scaleac_state.py", ["--learning-starts", "x"], ["--learning-starts", "{None}|INT"]),
+    ("scaleac_pixel.py", ["--hiden-dim", "3"], ["--hiden-dim", "did you mean --hidden-dim INT"]),
+    ("scaleac_pixel.py", ["--seed"], ["--seed"]),
 ])
 def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, script_path, script, argv, words):
     result = subprocess.run([sys.executable, script_path(script), *argv], cwd=tmp_path, capture_output=True,
@@ -73,6 +79,13 @@ def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, s
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and all(word in lines[0] for word in words), result.stderr
     assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script", ["sac_rr.py", "scaleac_state.py", "scaleac_pixel.py"])
+def test_help_still_prints_the_flags(tmp_path, script_path, script):
+    result = subprocess.run([sys.executable, script_path(script), "--help"], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 0 and "--replay-ratio" in result.stdout and not result.stderr
 
 
 @pytest.mark.parametrize("script, env_id, canonical", [
@@ -128,3 +141,20 @@ def test_capture_video_records_the_first_episode_of_each_evaluation_and_uploads_
         assert 0 < clip.duration <= episode_steps / sac_rr.VIDEO_FPS + 0.1
     uploads = [values["videos/eval"] for kind, *rest in calls if kind == "log" for values in rest[:1]]
     assert uploads == [("Video", os.path.join("videos", run_name, f"eval_{step}.mp4"), "mp4") for step in (150, 300)]
+
+
+@pytest.mark.slow
+def test_a_resumed_capture_video_run_still_renders(tmp_path, monkeypatch, script_path, rendering):
+    """The rendering backend follows the flags the run uses, which --resume merges from the
+    checkpoint: resuming a --capture-video run from the command line records its next video
+    (a backend chosen from the command line alone, before the merge, would be MUJOCO_GL=disable)."""
+    monkeypatch.chdir(tmp_path)
+    out = sac_rr.train(sac_args(total_timesteps=240, learning_starts=200, eval_interval=240, eval_episodes=1,
+                                max_episode_steps=20, capture_video=True))
+    env = {key: value for key, value in os.environ.items() if key != "MUJOCO_GL"}
+    result = subprocess.run([sys.executable, script_path("sac_rr.py"), "--resume", out["run_dir"],
+                             "--total-timesteps", "480"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    videos = sorted(path.name for path in (tmp_path / "videos" / os.path.basename(out["run_dir"])).iterdir())
+    assert videos == ["eval_240.mp4", "eval_480.mp4"]

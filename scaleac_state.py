@@ -32,6 +32,8 @@ import tyro
 
 SCRIPT = "scaleac_state"  # checkpoints name the script that wrote them
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log sigma
+SR_SAC_LOG_STD_RANGE = (-10.0, 2.0)  # SR-SAC's log sigma range, reached through a tanh
+ORTHOGONAL_GAIN = math.sqrt(2.0)  # SR-SAC's (jaxrl's) default_init scale
 TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
 MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
 
@@ -96,6 +98,8 @@ class Args:
     """initial temperature beta (kept fixed with --no-autotune)"""
     target_entropy: Optional[float] = None
     """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
+    network_style: Literal["auto", "redq", "sr-sac"] = "auto"
+    """initialisation and log-sigma range of actor and critics: REDQ's (Xavier-uniform, log sigma clamped to [-20, 2]) or SR-SAC's (orthogonal of gain sqrt(2), log sigma squashed into [-10, 2]); auto = REDQ's on MuJoCo, SR-SAC's on DMC"""
 
     # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
@@ -167,8 +171,9 @@ def suite_defaults(args: Args) -> dict:
     if networks == "auto":
         networks = "critic+actor" if is_dmc else "critic"
     interval = args.policy_update_interval or (1 if is_dmc else 20)
+    network_style = args.network_style if args.network_style != "auto" else ("sr-sac" if is_dmc else "redq")
     return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "policy_update_interval": interval,
-            "shrink_perturb_networks": networks}
+            "shrink_perturb_networks": networks, "network_style": network_style}
 
 
 def resolve_target_entropy(args: Args, act_dim: int) -> float:
@@ -184,9 +189,13 @@ def resolve_target_entropy(args: Args, act_dim: int) -> float:
 # ---------------------------------------------------------------------------------------------
 # Networks
 # ---------------------------------------------------------------------------------------------
-def xavier_init_(layer: nn.Linear) -> nn.Linear:
-    # REDQ's weights_init_: Xavier-uniform weights, zero biases
-    nn.init.xavier_uniform_(layer.weight)
+def init_layer_(layer: nn.Linear, style: str, gain: float = ORTHOGONAL_GAIN) -> nn.Linear:
+    # REDQ's weights_init_: Xavier-uniform weights; SR-SAC's (jaxrl's) default_init: orthogonal
+    # weights of gain sqrt(2) (its log-sigma head: gain 1); zero biases in both
+    if style == "sr-sac":
+        nn.init.orthogonal_(layer.weight, gain)
+    else:
+        nn.init.xavier_uniform_(layer.weight)
     nn.init.zeros_(layer.bias)
     return layer
 
@@ -195,12 +204,16 @@ class EnsembleLinear(nn.Module):
     """N independent linear layers stored as one stacked weight [N, in, out]: one batched matmul
     replaces N small ones (the speed-up at small layer sizes is the saved kernel launches)."""
 
-    def __init__(self, num_members: int, in_features: int, out_features: int):
+    def __init__(self, num_members: int, in_features: int, out_features: int, style: str = "redq"):
         super().__init__()
         self.weight = nn.Parameter(torch.empty(num_members, in_features, out_features))
         self.bias = nn.Parameter(torch.zeros(num_members, 1, out_features))
-        bound = math.sqrt(6.0 / (in_features + out_features))  # Xavier-uniform per member, as REDQ
-        nn.init.uniform_(self.weight, -bound, bound)
+        if style == "sr-sac":  # orthogonal per member, gain sqrt(2), as SR-SAC
+            for member in self.weight.data:
+                nn.init.orthogonal_(member, ORTHOGONAL_GAIN)
+        else:
+            bound = math.sqrt(6.0 / (in_features + out_features))  # Xavier-uniform per member, as REDQ
+            nn.init.uniform_(self.weight, -bound, bound)
 
     def forward(self, x: torch.Tensor, members: Optional[torch.Tensor] = None) -> torch.Tensor:
         # x: [N, B, in]; `members` picks a subset of the ensemble (the M target critics)
@@ -213,12 +226,12 @@ class EnsembleLinear(nn.Module):
 class EnsembleCritic(nn.Module):
     """N soft Q-functions Q_i(s, a), each a 2x256 ReLU MLP, evaluated in one pass."""
 
-    def __init__(self, num_critics: int, obs_dim: int, act_dim: int, hidden_dim: int):
+    def __init__(self, num_critics: int, obs_dim: int, act_dim: int, hidden_dim: int, style: str = "redq"):
         super().__init__()
         self.num_critics = num_critics
-        self.fc1 = EnsembleLinear(num_critics, obs_dim + act_dim, hidden_dim)
-        self.fc2 = EnsembleLinear(num_critics, hidden_dim, hidden_dim)
-        self.fc3 = EnsembleLinear(num_critics, hidden_dim, 1)
+        self.fc1 = EnsembleLinear(num_critics, obs_dim + act_dim, hidden_dim, style)
+        self.fc2 = EnsembleLinear(num_critics, hidden_dim, hidden_dim, style)
+        self.fc3 = EnsembleLinear(num_critics, hidden_dim, 1, style)
 
     def hidden_activations(self, obs, action, members=None) -> list:
         n = self.num_critics if members is None else len(members)
@@ -238,12 +251,13 @@ class EnsembleCritic(nn.Module):
 class Actor(nn.Module):
     """Tanh-Gaussian policy pi_theta(a|s): a 2x256 ReLU trunk with mean and log-sigma heads."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, action_low, action_high):
+    def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, action_low, action_high, style: str = "redq"):
         super().__init__()
-        self.fc1 = xavier_init_(nn.Linear(obs_dim, hidden_dim))
-        self.fc2 = xavier_init_(nn.Linear(hidden_dim, hidden_dim))
-        self.fc_mean = xavier_init_(nn.Linear(hidden_dim, act_dim))
-        self.fc_log_std = xavier_init_(nn.Linear(hidden_dim, act_dim))
+        self.fc1 = init_layer_(nn.Linear(obs_dim, hidden_dim), style)
+        self.fc2 = init_layer_(nn.Linear(hidden_dim, hidden_dim), style)
+        self.fc_mean = init_layer_(nn.Linear(hidden_dim, act_dim), style)
+        self.fc_log_std = init_layer_(nn.Linear(hidden_dim, act_dim), style, gain=1.0)
+        self.squash_log_std = style == "sr-sac"
         low, high = torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
@@ -255,7 +269,12 @@ class Actor(nn.Module):
 
     def forward(self, obs):
         h = self.hidden_activations(obs)[-1]
-        log_std = self.fc_log_std(h).clamp(LOG_STD_MIN, LOG_STD_MAX)
+        log_std = self.fc_log_std(h)
+        if self.squash_log_std:  # SR-SAC: squashed into [-10, 2] by a tanh
+            low, high = SR_SAC_LOG_STD_RANGE
+            log_std = low + 0.5 * (high - low) * (1.0 + torch.tanh(log_std))
+        else:  # REDQ: clamped into [-20, 2]
+            log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         return self.fc_mean(h), log_std
 
     def sample(self, obs, noise: Optional[torch.Tensor] = None):
@@ -396,12 +415,13 @@ class ScaleAC:
     """REDQ's actor, N critics, N target critics and temperature, plus the stored initial
     parameters theta_0 (actor) and phi_0 (critics) that Shrink & Perturb returns towards."""
 
-    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device, target_entropy: float):
+    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device, target_entropy: float,
+                 network_style: str = "redq"):
         self.args, self.device = args, device
-        self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high).to(device)
+        self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, network_style).to(device)
         # Line 1: N critics phi_i and targets phi_bar_i <- phi_i
-        self.qf = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim).to(device)
-        self.qf_target = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim).to(device)
+        self.qf = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
+        self.qf_target = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
@@ -527,7 +547,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     resolved["target_entropy"] = resolve_target_entropy(args, act_dim)
     learning_starts, policy_update_interval = resolved["learning_starts"], resolved["policy_update_interval"]
     agent = ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device,
-                    resolved["target_entropy"])  # Line 1
+                    resolved["target_entropy"], resolved["network_style"])  # Line 1
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
     # measurements draw their replay samples from their own generator: measuring never changes the run
@@ -1343,15 +1363,18 @@ def save_model(agent, path: str, obs_dim: int, act_dim: int) -> None:
     """The final actor and critics alone (no buffer, no optimizer): small, for evaluation or video."""
     save_checkpoint({"format": 1, "script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,
                      "hidden_dim": agent.args.hidden_dim, "num_critics": agent.args.num_critics,
-                     "env_id": agent.args.env_id, "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)
+                     "env_id": agent.args.env_id, "network_style": "sr-sac" if agent.actor.squash_log_std else "redq",
+                     "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)
 
 
 def load_model(path: str, device="cpu"):
     """(actor, critics) of a `--save-model` file, ready for `evaluate(actor, make_env(env_id, seed), ...)`."""
     state = torch.load(path, map_location=device, weights_only=True)
-    actor = Actor(state["obs_dim"], state["act_dim"], state["hidden_dim"], -np.ones(state["act_dim"]), np.ones(state["act_dim"]))
+    style = state.get("network_style", "redq")  # files written before the flag: REDQ's
+    actor = Actor(state["obs_dim"], state["act_dim"], state["hidden_dim"], -np.ones(state["act_dim"]),
+                  np.ones(state["act_dim"]), style)
     actor.load_state_dict(state["actor"])
-    qf = EnsembleCritic(state["num_critics"], state["obs_dim"], state["act_dim"], state["hidden_dim"])
+    qf = EnsembleCritic(state["num_critics"], state["obs_dim"], state["act_dim"], state["hidden_dim"], style)
     qf.load_state_dict(state["qf"])
     return actor.to(device), qf.to(device)
 

@@ -3,6 +3,7 @@ without side effects, the baselines' schedules and defaults, uniform replay, and
 pieces checked where the training loop uses them."""
 import itertools
 import math
+import os
 
 import gymnasium as gym
 import numpy as np
@@ -217,6 +218,47 @@ def test_suite_defaults_learning_starts_and_target_entropy():
 # ------------------------------------------------------------------------------------------
 # DrQ-v2's per-task configuration
 # ------------------------------------------------------------------------------------------
+def is_orthogonal(weight: torch.Tensor, gain: float) -> bool:
+    """weight [rows, cols] with orthonormal rows or columns (the shorter side), scaled by gain."""
+    w = weight if weight.shape[0] <= weight.shape[1] else weight.T
+    return torch.allclose(w @ w.T, gain**2 * torch.eye(w.shape[0]), atol=1e-4)
+
+
+@pytest.mark.parametrize("module", [sac_rr, sa])
+def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
+    """On DMC (SR-SAC's code, jaxrl): orthogonal weights of gain sqrt(2) in every layer (log-sigma
+    head: gain 1), zero biases, log sigma squashed into [-10, 2] by a tanh. On MuJoCo (REDQ's code):
+    Xavier-uniform weights, log sigma clamped into [-20, 2]. An explicit --network-style wins."""
+    torch.manual_seed(0)
+    assert module.suite_defaults(module.Args(env_id="cheetah-run"))["network_style"] == "sr-sac"
+    assert module.suite_defaults(module.Args(env_id="Hopper-v5"))["network_style"] == "redq"
+    assert module.suite_defaults(module.Args(env_id="cheetah-run", network_style="redq"))["network_style"] == "redq"
+    actor = module.Actor(17, 6, 64, -np.ones(6), np.ones(6), "sr-sac")
+    for layer, gain in [(actor.fc1, math.sqrt(2)), (actor.fc2, math.sqrt(2)), (actor.fc_mean, math.sqrt(2)),
+                        (actor.fc_log_std, 1.0)]:
+        assert is_orthogonal(layer.weight.detach(), gain) and not layer.bias.any()
+    critic = module.EnsembleCritic(3, 17, 6, 64, "sr-sac")
+    for layer in (critic.fc1, critic.fc2, critic.fc3):
+        assert all(is_orthogonal(member, math.sqrt(2)) for member in layer.weight.detach()) and not layer.bias.any()
+    assert not is_orthogonal(module.Actor(17, 6, 64, -np.ones(6), np.ones(6)).fc2.weight.detach(), math.sqrt(2))
+    # log sigma: -10 + 6 (1 + tanh(x)) for SR-SAC, clamp(x, -20, 2) for REDQ
+    with torch.no_grad():
+        for style, expected in [("sr-sac", lambda x: -10.0 + 6.0 * (1.0 + torch.tanh(x))),
+                                ("redq", lambda x: x.clamp(-20.0, 2.0))]:
+            net = module.Actor(17, 6, 64, -np.ones(6), np.ones(6), style)
+            obs = 30.0 * torch.randn(64, 17)  # large inputs reach both ends
+            raw = net.fc_log_std(net.hidden_activations(obs)[-1])
+            log_std = net(obs)[1]
+            assert torch.allclose(log_std, expected(raw)) and log_std.min() < -5 and log_std.max() > 1
+    # a run uses the resolved style, and a saved model keeps it
+    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=110, learning_starts=100,
+                                  save_model=True))
+    assert out["agent"].actor.squash_log_std and out["resolved"]["network_style"] == "sr-sac"
+    actor, _ = module.load_model(os.path.join(out["run_dir"], f"{out['agent'].args.exp_name}.model"))
+    assert actor.squash_log_std
+    assert not module.train(state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.squash_log_std
+
+
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
 def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering):
     """Issue 12: every value resolved once. The check, the run and its logs use one resolution

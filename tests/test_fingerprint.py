@@ -37,6 +37,12 @@ CASES = {
                                                    shrink_perturb_interval=90)),
     "scaleac_state-cartpole": ("scaleac_state", dict(STATE, env_id="cartpole-swingup", learning_starts=150,
                                                      num_critics=4, shrink_perturb_interval=90)),
+    # DMC with REDQ's networks: the DMC behaviour from before --network-style (SR-SAC's on DMC since)
+    "sac_rr-cartpole-redq-networks": ("sac_rr", dict(STATE, env_id="cartpole-swingup", learning_starts=150,
+                                                     network_style="redq")),
+    "scaleac_state-cartpole-redq-networks": ("scaleac_state", dict(STATE, env_id="cartpole-swingup",
+                                                                   learning_starts=150, num_critics=4,
+                                                                   shrink_perturb_interval=90, network_style="redq")),
     "scaleac_pixel-cartpole": ("scaleac_pixel", dict(env_id="cartpole-swingup", total_timesteps=60, learning_starts=40,
                                                      batch_size=8, hidden_dim=32, feature_dim=16, replay_ratio=1.5,
                                                      num_critics=3, eval_interval=30, eval_episodes=1,

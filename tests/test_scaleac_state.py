@@ -113,11 +113,11 @@ def test_shrink_perturb_fires_at_multiples_of_the_interval():
 def test_suite_defaults_follow_appendix_c():
     mujoco = sa.suite_defaults(tiny_args(env_id="Hopper-v5"))
     assert mujoco == {"suite": "mujoco", "learning_starts": 200, "policy_update_interval": 20,
-                      "shrink_perturb_networks": "critic"}
+                      "shrink_perturb_networks": "critic", "network_style": "redq"}
     assert sa.resolve_target_entropy(tiny_args(env_id="Hopper-v5"), act_dim=3) == -1.0
     dmc = sa.suite_defaults(tiny_args(env_id="dog-run"))
     assert dmc == {"suite": "dmc", "learning_starts": 200, "policy_update_interval": 1,
-                   "shrink_perturb_networks": "critic+actor"}
+                   "shrink_perturb_networks": "critic+actor", "network_style": "sr-sac"}
     assert sa.resolve_target_entropy(tiny_args(env_id="dog-run"), act_dim=38) == -19.0
     override = tiny_args(env_id="dog-run", policy_update_interval=5, shrink_perturb_networks="critic", target_entropy=-2.5)
     assert (sa.suite_defaults(override)["policy_update_interval"], sa.suite_defaults(override)["shrink_perturb_networks"],

@@ -13,7 +13,7 @@ STATE = ("sac_rr.py", "scaleac_state.py")
 ALL = STATE + ("scaleac_pixel.py",)
 SHARED = {
     # the algorithm part: networks, replay, the dormant metric, evaluation
-    **{name: STATE for name in ["xavier_init_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
+    **{name: STATE for name in ["init_layer_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
                                 "evaluate"]},
     **{name: ALL for name in ["uniform_indices", "dormant_scores", "dormant_ratios"]},
     # the appendix

@@ -137,7 +137,7 @@ class Args:
         self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
 
 # ---------------------------------------------------------------------------------------------
-# Suite defaults: the settings of the codebase the paper ran each suite on (Appendix B)
+# Suite defaults: the settings of the codebase the paper ran each suite on (the paper's App. B)
 # ---------------------------------------------------------------------------------------------
 # REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}

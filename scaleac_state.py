@@ -156,7 +156,7 @@ class Args:
 
 
 # ---------------------------------------------------------------------------------------------
-# Suite defaults: Appendix C, and the settings of the codebase the paper ran each suite on (Appendix B)
+# Suite defaults: the paper's App. C, and the settings of the codebase it ran each suite on (App. B)
 # ---------------------------------------------------------------------------------------------
 # REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}

@@ -20,7 +20,7 @@ import sys
 import time
 from contextlib import closing
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
 import numpy as np
@@ -774,6 +774,11 @@ def validate_args(args: Args) -> dict:
         if not ok:
             raise ValueError(f"{flag} must be {allowed} (got {value!r})")
 
+    for name, kind in get_type_hints(Args).items():  # the choice flags: tyro checks them on the CLI only
+        if get_origin(kind) is Literal:
+            choices = get_args(kind)
+            require(getattr(args, name) in choices, "--" + name.replace("_", "-"), "one of " + ", ".join(choices),
+                    getattr(args, name))
     require(args.replay_ratio >= 1, "--replay-ratio", "an integer >= 1", args.replay_ratio)
     require(args.reset_interval >= 0, "--reset-interval", "an integer >= 0 (0 = off)", args.reset_interval)
     require(args.reset_check_interval >= 0, "--reset-check-interval", "an integer >= 0 (0 = exact multiples of --reset-interval)",

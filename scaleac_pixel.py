@@ -21,7 +21,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 # headless rendering by default; must be set before MuJoCo or dm_control is imported
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -965,6 +965,12 @@ def validate_args(args: Args) -> dict:
     def require(ok: bool, flag: str, allowed: str, value) -> None:
         if not ok:
             raise ValueError(f"{flag} must be {allowed} (got {value!r})")
+
+    for name, kind in get_type_hints(Args).items():  # the choice flags: tyro checks them on the CLI only
+        if get_origin(kind) is Literal:
+            choices = get_args(kind)
+            require(getattr(args, name) in choices, "--" + name.replace("_", "-"), "one of " + ", ".join(choices),
+                    getattr(args, name))
 
     if dmc_task(args.env_id) is None:
         raise ValueError(f"--env-id {args.env_id!r} is not a DeepMind Control task: pixels need a DMC task as "

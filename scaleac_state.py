@@ -21,7 +21,7 @@ import sys
 import time
 from contextlib import closing
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
 import numpy as np
@@ -806,6 +806,11 @@ def validate_args(args: Args) -> dict:
         if not ok:
             raise ValueError(f"{flag} must be {allowed} (got {value!r})")
 
+    for name, kind in get_type_hints(Args).items():  # the choice flags: tyro checks them on the CLI only
+        if get_origin(kind) is Literal:
+            choices = get_args(kind)
+            require(getattr(args, name) in choices, "--" + name.replace("_", "-"), "one of " + ", ".join(choices),
+                    getattr(args, name))
     require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
     require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)

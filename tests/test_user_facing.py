@@ -31,6 +31,13 @@ def cases():
         yield name, dict(alpha_lr=0.0), "--alpha-lr"
         yield name, dict(total_timesteps=3000, learning_starts=None), "--learning-starts"  # the suite default, 5000
     yield "scaleac_state", dict(num_critics=0, num_min_critics=0), "--num-critics"
+    # choice flags set from Python (tyro checks them on the CLI only); these fell back to a default silently
+    yield "sac_rr", dict(network_style="sr_sac"), "--network-style"
+    yield "scaleac_state", dict(network_style="jaxrl"), "--network-style"
+    yield "scaleac_state", dict(shrink_perturb_networks="both"), "--shrink-perturb-networks"
+    yield "scaleac_state", dict(shrink_perturb_targets="reset"), "--shrink-perturb-targets"
+    yield "scaleac_pixel", dict(actor_q="max"), "--actor-q"
+    yield "scaleac_pixel", dict(shrink_perturb_optimizer="zero"), "--shrink-perturb-optimizer"
     yield "scaleac_pixel", dict(feature_dim=0), "--feature-dim"
     yield "scaleac_pixel", dict(buffer_size=1), "--buffer-size"
     yield "scaleac_pixel", dict(frame_stack=0), "--frame-stack"

@@ -289,3 +289,30 @@ def test_event_files_and_exported_scalars_agree(tmp_path, capsys):
             cell = f"{value:.4g} [{value:.4g}, {value:.4g}] (n=1)"
             section = text.split(f"**{tag}**")[1].split("**")[0]
             assert f"| Hopper-v5 | {step} | {cell} |" in section, (tag, step, section)
+
+
+# ------------------------------------------------------------------------------------------
+# untrained_returns.py
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("script, style", [("sac_rr", "sr-sac"), ("scaleac_state", "redq")])
+def test_untrained_returns_reproduce_a_runs_evaluations_before_learning(tmp_path, monkeypatch, script, style):
+    """untrained_returns.py rebuilds seed s's untrained actor: its numbers are the ones a real run
+    logged at each evaluation before learning started (fails if the seeding, the build order or the
+    evaluation seeds of the scripts drift from what it assumes)."""
+    import importlib
+
+    import untrained_returns
+    module = importlib.import_module(script)
+    monkeypatch.chdir(tmp_path)
+    seed, episode_steps = 3, 25
+    args = module.Args(env_id="cheetah-run", seed=seed, network_style=style, total_timesteps=90, learning_starts=70,
+                       batch_size=16, eval_interval=30, eval_episodes=2, dormant_interval=0,
+                       max_episode_steps=episode_steps, progress_bar=False, log_interval=10)
+    logged = plot.read_scalars(module.train(args)["run_dir"])["eval/episodic_return"]
+    assert list(logged[0]) == [30, 60, 90]
+    for step, value in zip(logged[0][:2], logged[1][:2]):  # 30 and 60: before learning starts at 70
+        rebuilt = untrained_returns.untrained_returns("cheetah-run", seed, style, int(step), 2, episode_steps)
+        assert rebuilt == pytest.approx(value, rel=1e-6), (step, rebuilt, value)
+    # after learning the actor has moved: the untrained one no longer gives the logged value
+    assert untrained_returns.untrained_returns("cheetah-run", seed, style, 90, 2, episode_steps) != pytest.approx(
+        logged[1][2], rel=1e-6)

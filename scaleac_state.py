@@ -257,7 +257,7 @@ class Actor(nn.Module):
         self.fc2 = init_layer_(nn.Linear(hidden_dim, hidden_dim), style)
         self.fc_mean = init_layer_(nn.Linear(hidden_dim, act_dim), style)
         self.fc_log_std = init_layer_(nn.Linear(hidden_dim, act_dim), style, gain=1.0)
-        self.squash_log_std = style == "sr-sac"
+        self.style = style  # how log sigma is bounded, and what a model file records
         low, high = torch.as_tensor(action_low, dtype=torch.float32), torch.as_tensor(action_high, dtype=torch.float32)
         self.register_buffer("action_scale", (high - low) / 2.0)
         self.register_buffer("action_bias", (high + low) / 2.0)
@@ -270,7 +270,7 @@ class Actor(nn.Module):
     def forward(self, obs):
         h = self.hidden_activations(obs)[-1]
         log_std = self.fc_log_std(h)
-        if self.squash_log_std:  # SR-SAC: squashed into [-10, 2] by a tanh
+        if self.style == "sr-sac":  # SR-SAC: squashed into [-10, 2] by a tanh
             low, high = SR_SAC_LOG_STD_RANGE
             log_std = low + 0.5 * (high - low) * (1.0 + torch.tanh(log_std))
         else:  # REDQ: clamped into [-20, 2]
@@ -1368,7 +1368,7 @@ def save_model(agent, path: str, obs_dim: int, act_dim: int) -> None:
     """The final actor and critics alone (no buffer, no optimizer): small, for evaluation or video."""
     save_checkpoint({"format": 1, "script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,
                      "hidden_dim": agent.args.hidden_dim, "num_critics": agent.args.num_critics,
-                     "env_id": agent.args.env_id, "network_style": "sr-sac" if agent.actor.squash_log_std else "redq",
+                     "env_id": agent.args.env_id, "network_style": agent.actor.style,
                      "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)
 
 

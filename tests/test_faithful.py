@@ -253,10 +253,10 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
     # a run uses the resolved style, and a saved model keeps it
     out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=110, learning_starts=100,
                                   save_model=True))
-    assert out["agent"].actor.squash_log_std and out["resolved"]["network_style"] == "sr-sac"
+    assert out["agent"].actor.style == "sr-sac" and out["resolved"]["network_style"] == "sr-sac"
     actor, _ = module.load_model(os.path.join(out["run_dir"], f"{out['agent'].args.exp_name}.model"))
-    assert actor.squash_log_std
-    assert not module.train(state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.squash_log_std
+    assert actor.style == "sr-sac"
+    assert module.train(state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.style == "redq"
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))

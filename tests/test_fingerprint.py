@@ -2,9 +2,10 @@
 optimizer state, replay contents, every logged scalar but the timing ones). A reorganisation of a
 script must leave its fingerprints unchanged.
 
-The hashes hold for one machine type and torch build (float kernels differ between CPUs), so they
-are stored per platform in tests/fingerprints.json; on another platform the test skips. Record
-them, at the commit whose behaviour is the reference, with
+The hashes hold for one CPU instruction set and torch build (float kernels differ between them), so
+they are stored per platform in tests/fingerprints.json; on another platform the test skips, and
+fails where SCALEAC_REQUIRE_FINGERPRINTS=1 (CI). Record them, at the commit whose behaviour is the
+reference, with
 
     python tests/test_fingerprint.py --record
 """
@@ -53,13 +54,10 @@ CASES = {
 
 
 def platform_key() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu} | torch {torch.__version__} | numpy {np.__version__}"
+    """What changes float results: the CPU's vector instructions as torch dispatches to them (not the
+    CPU's model string, which differs between machines of one kind), and the torch and numpy builds."""
+    return (f"{platform.machine()} {torch.backends.cpu.get_cpu_capability()} | torch {torch.__version__}"
+            f" | numpy {np.__version__}")
 
 
 def digest_tensors(items) -> str:
@@ -111,6 +109,8 @@ def stored() -> dict:
 def test_behaviour_fingerprint_unchanged(case, tmp_path, rendering):
     expected = stored().get(platform_key(), {}).get(case)
     if expected is None:
+        if os.environ.get("SCALEAC_REQUIRE_FINGERPRINTS") == "1":
+            pytest.fail(f"no fingerprint recorded for this platform ({platform_key()}); CI requires one")
         pytest.skip(f"no fingerprint recorded for this platform ({platform_key()}); see the module docstring")
     assert fingerprint(case, str(tmp_path / "run")) == expected
 

@@ -1,6 +1,7 @@
 # SAC at any replay ratio, with SR-SAC's periodic full reset, and the dormant-neuron metric.
 # Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": the SAC of Sections 2.1 and 3.1 (Eq. (1)-(2) with
-# N = M = 2 critics and the min over both in the actor loss), the dormant neurons of Section 2.4
+# N = M = 2 critics; the actor loss takes their mean on MuJoCo as REDQ's code, their min on DMC as
+# SR-SAC's: --actor-q), the dormant neurons of Section 2.4
 # (Definition 1, Eq. (5)), the baselines of Section 4 (SAC, SR-SAC). Docs: docs/sac_rr.md.
 #   SAC:      python sac_rr.py --env-id Hopper-v5
 #   Figure 1: python sac_rr.py --env-id Hopper-v5 --replay-ratio 32 --policy-update-interval 20
@@ -75,6 +76,8 @@ class Args:
     """initial temperature beta (kept fixed with --no-autotune)"""
     target_entropy: Optional[float] = None
     """entropy target of the temperature loss (None = suite default: REDQ's MBPO values on MuJoCo, -|A| where it has none; SR-SAC's -|A|/2 on DMC)"""
+    actor_q: Literal["auto", "mean", "min"] = "auto"
+    """the critics' value in the actor loss, Eq. (2): their mean (REDQ's code, whose SAC is REDQ with N = M = 2) or min (SR-SAC's, CleanRL's); auto = mean on MuJoCo, min on DMC"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
     """initialisation and log-sigma range of actor and critics: REDQ's (Xavier-uniform, log sigma clamped to [-20, 2]) or SR-SAC's (orthogonal of gain sqrt(2), log sigma squashed into [-10, 2]); auto = REDQ's on MuJoCo, SR-SAC's on DMC"""
     # SR-SAC
@@ -149,7 +152,9 @@ def suite_defaults(args: Args) -> dict:
     is_dmc = dmc_task(args.env_id) is not None
     learning_starts = args.learning_starts if args.learning_starts is not None else (10_000 if is_dmc else 5000)
     network_style = args.network_style if args.network_style != "auto" else ("sr-sac" if is_dmc else "redq")
-    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "network_style": network_style}
+    actor_q = args.actor_q if args.actor_q != "auto" else ("min" if is_dmc else "mean")
+    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "network_style": network_style,
+            "actor_q": actor_q}
 
 
 def resolve_target_entropy(args: Args, act_dim: int) -> float:
@@ -371,8 +376,8 @@ class SAC:
     the same initialisation (SR-SAC rebuilds from the same seed)."""
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device,
-                 target_entropy: Optional[float] = None, network_style: str = "redq"):
-        self.args, self.device = args, device
+                 target_entropy: Optional[float] = None, network_style: str = "redq", actor_q: str = "mean"):
+        self.args, self.device, self.actor_q = args, device, actor_q
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, network_style).to(device)
         self.qf = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
         self.qf_target = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
@@ -429,12 +434,14 @@ class SAC:
         torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), 1.0 - self.args.rho)
 
     def update_actor(self, data: dict, noise=None) -> dict:
-        """Eq. (2) with the min of the two critics (SAC): descend beta log pi(a~|s) - min_i Q_i(s, a~); then the temperature."""
+        """Eq. (2): descend beta log pi(a~|s) - Q(s, a~), Q the mean of the two critics (REDQ's code)
+        or their min (SR-SAC's); then the temperature."""
         # critics frozen: no weight gradients are computed for them in the actor's backward pass
         self.qf.requires_grad_(False)
         action, log_prob = self.actor.sample(data["obs"], noise)
-        min_q = self.qf(data["obs"], action).min(dim=0).values
-        actor_loss = (self.alpha * log_prob - min_q).mean()
+        q_values = self.qf(data["obs"], action)  # [2, B]
+        q = q_values.mean(dim=0) if self.actor_q == "mean" else q_values.min(dim=0).values
+        actor_loss = (self.alpha * log_prob - q).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
@@ -483,16 +490,20 @@ class SAC:
 # ---------------------------------------------------------------------------------------------
 # SR-SAC's reset schedule
 # ---------------------------------------------------------------------------------------------
-def reset_is_due(args: Args, updates_since_reset: int, global_step: int) -> bool:
+def reset_is_due(args: Args, updates_since_reset: int, global_step: int, head_start: bool) -> bool:
     """SR-SAC's schedule (its train_parallel.py): at the first check point (every
     `reset_check_interval` env steps, its evaluation interval) at which more than `reset_interval`
-    updates have passed since the last reset; the count then restarts. With `reset_check_interval` 0:
-    at the end of every env step whose updates reached the next multiple of `reset_interval`."""
+    updates have passed since the last reset; the count then restarts. `head_start`: before the first
+    reset, SR-SAC's count holds one env step of updates more than ours (its loop updates from its
+    step `learning_starts`, ours from the step after), so its resets fall where SR-SAC's do. With
+    `reset_check_interval` 0: at the end of every env step whose updates reached the next multiple
+    of `reset_interval`."""
     if not args.reset_interval:
         return False
     if args.reset_check_interval == 0:
         return updates_since_reset >= args.reset_interval
-    return updates_since_reset > args.reset_interval and global_step % args.reset_check_interval == 0
+    count = updates_since_reset + (args.replay_ratio if head_start else 0)
+    return count > args.reset_interval and global_step % args.reset_check_interval == 0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -508,7 +519,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     resolved["target_entropy"] = resolve_target_entropy(args, act_dim)
     learning_starts = resolved["learning_starts"]
     agent = SAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device, resolved["target_entropy"],
-                resolved["network_style"])
+                resolved["network_style"], resolved["actor_q"])
     rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
     action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
     # measurements draw their replay samples from their own generator: measuring never changes the run
@@ -572,7 +583,8 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                                                     args.seed + 10_000 + global_step, frames), global_step, frames)
 
             # SR-SAC: the full reset, after this step's measurements (as SR-SAC's code evaluates first)
-            if reset_is_due(args, updates_since_reset, global_step):
+            head_start = not reset_steps and learning_starts > 0  # SR-SAC's count before its first reset
+            if reset_is_due(args, updates_since_reset, global_step, head_start):
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
                 if data is not None:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_reset")

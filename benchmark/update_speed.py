@@ -283,7 +283,7 @@ def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None):
     return run, args.replay_ratio
 
 
-def make_sac(obs_dim, act_dim, extra=None):
+def make_sac(obs_dim, act_dim, extra=None):  # the MuJoCo default: the actor on the critics' mean (REDQ's code)
     args = sac_rr.Args(**(extra or {}))
     agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE)
     rb = sac_rr.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
@@ -599,8 +599,7 @@ def main():
     for size_name in (["Hopper"] if opts.quick else ["Hopper", "Humanoid"]):
         obs_dim, act_dim = SIZES[size_name]
         configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", (tuned, "sac", dict(obs_dim=obs_dim, act_dim=act_dim)),
-                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=2, policy_update_interval=1,
-                                                min_policy=True))))
+                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=2, policy_update_interval=1))))
     hopper = dict(obs_dim=11, act_dim=3)
     plain_hopper = dict(hopper, num_critics=10, policy_update_interval=20)
     if DEVICE.type == "cpu":  # both sides under the same allocator setting: the code's share of the ratio
@@ -620,7 +619,7 @@ def main():
                             (tuned, "scaleac", dict(size, policy_update_interval=20, extra={"cudagraphs": True})),
                             (default, "plain", dict(size, num_critics=10, policy_update_interval=20))))
         graphed.append(("sac_rr Hopper, --cudagraphs", (tuned, "sac", dict(hopper, extra={"cudagraphs": True})),
-                        (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1, min_policy=True))))
+                        (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1))))
         configs = graphed + configs
         if not opts.no_compile:  # with compile too, last: Hopper only, each compile of the two update steps takes a while
             configs.append(("scaleac_state Hopper T_theta=20, --cudagraphs --compile",

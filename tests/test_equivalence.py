@@ -67,13 +67,16 @@ def test_scaleac_update_equals_plain_redq(policy_update_interval):
         assert_same(agent, plain)
 
 
-def test_sac_update_equals_plain_sac():
+@pytest.mark.parametrize("actor_q", ["mean", "min"])
+def test_sac_update_equals_plain_sac(actor_q):
+    """mean: REDQ's Naive SAC (REDQ with N = M = 2, its policy loss on the critics' average), the
+    MuJoCo default; min: SR-SAC's and CleanRL's SAC, the DMC default."""
     torch.manual_seed(0)
     obs_dim, act_dim = 5, 3
     agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), sac_rr.Args(hidden_dim=32),
-                       torch.device("cpu"))
+                       torch.device("cpu"), actor_q=actor_q)
     plain = update_speed.PlainREDQ(obs_dim, act_dim, num_critics=2, num_min=2, hidden=32, target_entropy=-3.0,
-                                   min_policy=True)
+                                   min_policy=actor_q == "min")
     copy_into_plain(agent, plain)
     g = torch.Generator().manual_seed(1)
     for _ in range(8):

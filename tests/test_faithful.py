@@ -150,22 +150,47 @@ def test_exact_reset_schedule_follows_multiples_of_the_interval():
     assert out["num_updates"] == 90
 
 
-@pytest.mark.parametrize("learning_starts, expected", [(None, [35_000, 60_000, 85_000]),
-                                                     (9999, [30_000, 55_000, 80_000])])
-def test_sr_sac_paper_preset_reset_points(learning_starts, expected):
-    """RR 128, 2.56M updates, checks every 5000 steps. With the DMC default of 10000 random steps the
-    count passes 2.56M after step 30000 and the reset waits for 35000; SR-SAC's own loop updates from
-    its step 10000 (9999 random steps), which --learning-starts 9999 reproduces: 30000, 55000, ..."""
-    args = sac_rr.Args(env_id="humanoid-run", replay_ratio=128, reset_interval=2_560_000,
-                       learning_starts=learning_starts)
-    first_update = sac_rr.suite_defaults(args)["learning_starts"] + 1
+def sr_sac_reset_steps(replay_ratio: int, start_training: int, last_step: int, reset_interval: int = 2_560_000,
+                       eval_interval: int = 5000) -> list:
+    """The env steps at which SR-SAC's train_parallel.py resets, its loop's bookkeeping line by line:
+    `for i in range(1, max_steps + 1)`: random actions while `i < start_training`, updates when
+    `i >= start_training`, then `if update_count > reset_interval and i % eval_interval == 0`."""
+    update_count, resets = 0, []
+    for i in range(1, last_step + 1):
+        if i >= start_training:
+            update_count += replay_ratio
+        if update_count > reset_interval and i % eval_interval == 0:
+            resets.append(i)
+            update_count = 0
+    return resets
+
+
+@pytest.mark.parametrize("replay_ratio", [8, 16, 32, 64, 128])
+def test_sr_sac_reset_points_equal_sr_sac_codes_at_every_ratio_of_its_sweep(replay_ratio):
+    """The DMC defaults (10000 random steps, 2.56M updates, checks every 5000 steps): our loop's
+    bookkeeping with reset_is_due gives the steps SR-SAC's code gives (RR 128: 30000, 55000, 80000)."""
+    args = sac_rr.Args(env_id="humanoid-run", replay_ratio=replay_ratio, reset_interval=2_560_000)
+    learning_starts = sac_rr.suite_defaults(args)["learning_starts"]
+    last_step = learning_starts + 3 * 2_560_000 // replay_ratio + 20_000  # three resets and more
     since, resets = 0, []
-    for step in range(first_update, 90_001):  # the loop's bookkeeping, step by step
+    for step in range(learning_starts + 1, last_step + 1):  # train's bookkeeping, step by step
         since += args.replay_ratio
-        if sac_rr.reset_is_due(args, since, step):
+        if sac_rr.reset_is_due(args, since, step, head_start=not resets):
             resets.append(step)
             since = 0
-    assert resets == expected
+    expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step)
+    assert resets == expected and len(resets) >= 3
+    if replay_ratio == 128:
+        assert resets[:3] == [30_000, 55_000, 80_000]
+
+
+def test_sr_sac_reset_points_in_a_run_equal_sr_sac_codes():
+    """A real run, scaled down (RR 4, 80 updates = 20 env steps, checks every 10 steps, 30 random
+    steps): its reset steps are those of SR-SAC's loop (without the head start: 60, 90, 120)."""
+    out = sac_rr.train(state_args(sac_rr, total_timesteps=120, learning_starts=30, replay_ratio=4,
+                                  reset_interval=80, reset_check_interval=10))
+    expected = sr_sac_reset_steps(4, start_training=30, last_step=120, reset_interval=80, eval_interval=10)
+    assert out["reset_steps"] == expected == [50, 80, 110]
 
 
 # ------------------------------------------------------------------------------------------
@@ -213,6 +238,22 @@ def test_suite_defaults_learning_starts_and_target_entropy():
                                   replay_ratio=1))
     assert out["num_updates"] == 1 and out["resolved"]["learning_starts"] == 10_000
     assert out["agent"].target_entropy == -0.5
+
+
+@pytest.mark.parametrize("env_id, expected", [("Hopper-v5", "mean"), ("cartpole-swingup", "min")])
+def test_sac_actor_q_follows_the_suites_codebase(env_id, expected, tmp_path):
+    """SAC's actor loss: the critics' mean on MuJoCo (REDQ's code), their min on DMC (SR-SAC's);
+    the run uses it and logs it with the resolved hyperparameters; the flag overrides it."""
+    out = sac_rr.train(state_args(sac_rr, env_id=env_id, total_timesteps=102, learning_starts=100, replay_ratio=1),
+                       run_dir=str(tmp_path / "run"))
+    assert out["resolved"]["actor_q"] == out["agent"].actor_q == expected
+    from tbparse import SummaryReader
+
+    text = SummaryReader(str(tmp_path / "run")).text
+    table = text[text.tag == "hyperparameters"].value.iloc[0]
+    assert f"|resolved_actor_q|{expected}|" in table
+    other = {"mean": "min", "min": "mean"}[expected]
+    assert sac_rr.suite_defaults(sac_rr.Args(env_id=env_id, actor_q=other))["actor_q"] == other
 
 
 # ------------------------------------------------------------------------------------------

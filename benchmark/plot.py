@@ -13,8 +13,9 @@
 Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
 seed, variant, commit, machine) and either `scalars.csv` or TensorBoard event files (read with
 tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
-vary). A curve is the mean over seeds with a 95% bootstrap confidence band (resampling seeds);
-with `--aggregate iqm` several tasks are pooled into the interquartile mean with rliable's
+vary). A curve is the mean over seeds, each seed drawn as a thin line and the band their range
+(minimum to maximum: with 2-5 seeds a bootstrap "95% interval" of the mean is about that range and
+would promise a coverage it does not have); with `--aggregate iqm` several tasks are pooled into the interquartile mean with rliable's
 stratified bootstrap intervals (scores normalised per task by the best group mean at that step).
 Figures are written as PNG and PDF, with the runs' commits, machines and seeds in the PNG's
 metadata and in `{out}.json`.
@@ -144,17 +145,10 @@ def aligned(runs: list, metric: str):
 # ---------------------------------------------------------------------------------------------
 # Statistics
 # ---------------------------------------------------------------------------------------------
-def mean_and_ci(values: np.ndarray, seed: int = 0):
-    """Mean over seeds (axis 0) and its 95% percentile-bootstrap interval, per column."""
+def mean_and_range(values: np.ndarray):
+    """Mean over seeds (axis 0) and the seeds' minimum and maximum, per column."""
     values = np.atleast_2d(values)
-    mean = values.mean(axis=0)
-    if values.shape[0] < 2:
-        return mean, mean.copy(), mean.copy()
-    rng = np.random.default_rng(seed)
-    picks = rng.integers(0, values.shape[0], (BOOTSTRAP_SAMPLES, values.shape[0]))
-    means = values[picks].mean(axis=1)  # [samples, columns]
-    tail = (1.0 - CONFIDENCE) / 2 * 100
-    return mean, np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+    return values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
 def iqm_and_ci(score_matrix: np.ndarray, seed: int = 0):
@@ -204,19 +198,21 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
         if aggregate == "iqm":
             for label in dict.fromkeys(lbl for _, lbl in groups):
                 steps, mean, low, high = aggregate_curve(groups, label, metric)
-                plotted[(metric, envs[0], label)] = (steps, mean, low, high, None)
+                plotted[(metric, envs[0], label)] = (steps, mean, low, high, None, None)
         else:
             for (env, label), members in groups.items():
                 steps, values = aligned(members, metric)
                 if steps.size:
-                    plotted[(metric, env, label)] = (steps, *mean_and_ci(values), values.shape[0])
+                    plotted[(metric, env, label)] = (steps, *mean_and_range(values), values.shape[0], values)
         for col, env in enumerate(envs):
             ax = axes[row][col]
-            for (m, e, label), (steps, mean, low, high, n) in plotted.items():
+            for (m, e, label), (steps, mean, low, high, n, seeds) in plotted.items():
                 if m == metric and e == env:
-                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})",
-                                    linestyle="--" if label in reference_labels else "-")
-                    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.2, linewidth=0)
+                    style = "--" if label in reference_labels else "-"
+                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})", linestyle=style)
+                    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
+                    for seed_values in seeds if seeds is not None else []:
+                        ax.plot(steps, seed_values, color=line.get_color(), linestyle=style, linewidth=0.6, alpha=0.5)
             ax.set_title(env if row == 0 else "")
             ax.set_xlabel("env steps")
             ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
@@ -274,7 +270,7 @@ def plot_final(runs: list, metric: str, kind: str, last: int):
                 for ratio in ratios:
                     members = [r for r in env_runs if r["method"] == method and r["replay_ratio"] == ratio]
                     finals, step = final_values(members, metric, last)
-                    mean, low, high = (float(x[0]) for x in mean_and_ci(finals[:, None]))
+                    mean, low, high = (float(x[0]) for x in mean_and_range(finals[:, None]))
                     stats.append((mean, low, high))
                     table[(env, f"{method} RR {ratio:g}")] = (mean, low, high, len(finals), step)
                 mean, low, high = (np.array(x) for x in zip(*stats))
@@ -286,7 +282,7 @@ def plot_final(runs: list, metric: str, kind: str, last: int):
             labels, stats = [], []
             for (e, label), members in group(env_runs, by).items():
                 finals, step = final_values(members, metric, last)
-                mean, low, high = (float(x[0]) for x in mean_and_ci(finals[:, None]))
+                mean, low, high = (float(x[0]) for x in mean_and_range(finals[:, None]))
                 labels.append(label), stats.append((mean, low, high))
                 table[(env, label)] = (mean, low, high, len(finals), step)
             mean, low, high = (np.array(x) for x in zip(*stats))
@@ -311,7 +307,8 @@ def fmt(mean, low, high, n) -> str:
 def curves_table(plotted: dict, metric: str, table_steps: list) -> str:
     envs = list(dict.fromkeys(e for m, e, _ in plotted if m == metric))
     labels = list(dict.fromkeys(lbl for m, _, lbl in plotted if m == metric))
-    lines = [f"**{metric}**: mean over seeds [95% bootstrap CI] at each step", "",
+    band = "95% stratified bootstrap CI of the IQM" if any(e[4] is None for e in plotted.values()) else "seeds' min, max"
+    lines = [f"**{metric}**: mean over seeds [{band}] at each step", "",
              "| task | step | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
     for env in envs:
         for step in table_steps:
@@ -331,7 +328,7 @@ def curves_table(plotted: dict, metric: str, table_steps: list) -> str:
 def final_table(table: dict, metric: str, last: int) -> str:
     labels = list(dict.fromkeys(lbl for _, lbl in table))
     envs = list(dict.fromkeys(e for e, _ in table))
-    lines = [f"**{metric}**, mean of the last {last} logged points per seed: mean over seeds [95% bootstrap CI]", "",
+    lines = [f"**{metric}**, mean of the last {last} logged points per seed: mean over seeds [seeds' min, max]", "",
              "| task | " + " | ".join(labels) + " |", "|---|" + "---|" * len(labels)]
     for env in envs:
         cells = [fmt(*table[(env, lbl)][:4]) + f" @ {table[(env, lbl)][4]}" if (env, lbl) in table else "-"

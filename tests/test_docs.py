@@ -80,3 +80,37 @@ def test_no_link_leaves_the_repository(path):
         resolved = os.path.normpath(os.path.join(os.path.dirname(path), target))
         assert resolved.startswith(ROOT + os.sep) and os.path.exists(resolved), f"{path}: broken link {target}"
     assert not re.search(r"`(\.\./|shared/)", text), f"{path} cites a file outside the repository"
+
+
+def test_published_numbers_are_the_means_of_the_read_results_files():
+    """docs/results.md, item 4: every published mean (and its range) is recomputed from the per-seed
+    values copied from the authors' results files (benchmark/reference/*.csv), all seeds."""
+    import csv
+
+    values = {}
+    for path in glob.glob(os.path.join(ROOT, "benchmark", "reference", "*.csv")):
+        with open(path) as f:
+            for row in csv.DictReader(f):
+                values.setdefault((row["method"], row["env_id"], int(row["step"])), []).append(
+                    float(row["eval/episodic_return"]))
+    with open(os.path.join(ROOT, "docs", "results.md")) as f:
+        section = f.read().split("## 4. Published numbers")[1].split("\n## ")[0]
+    rows = [line.split("|")[1:-1] for line in section.splitlines()
+            if line.startswith("| ") and not line.startswith("| task |")]
+    method_names = {"SR-SAC": "sr-sac-authors", "REDQ": "redq-authors"}
+    checked = 0
+    for task, method, published, steps, *_ in [[cell.strip() for cell in row] for row in rows]:
+        name = method_names.get(method.split(" (")[0])
+        if name is None or not published[0].isdigit():
+            continue
+        numbers = re.findall(r"([\d.]+) \(([\d.]+)-([\d.]+), (\d+)\)", published)
+        step_values = [int(float(step.rstrip("kM")) * (1e6 if step.endswith("M") else 1e3))
+                       for step in steps.split(" / ")]
+        assert len(numbers) == len(step_values), (task, method)
+        for (mean, low, high, n), step in zip(numbers, step_values):
+            seeds = values[(name, task, step)]
+            assert int(n) == len(seeds), (task, method, step)
+            assert float(mean) == pytest.approx(sum(seeds) / len(seeds), abs=0.051), (task, method, step)
+            assert (float(low), float(high)) == (min(seeds), max(seeds)), (task, method, step)
+            checked += 1
+    assert checked >= 7  # every published number of the table

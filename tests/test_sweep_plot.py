@@ -187,7 +187,7 @@ def fake_run(root, method, env_id, seed, values, ratio=8, variant="", tag="eval/
                                                   "command": "--x", "commit": "abc", "machine": "test", "finished": True}))
 
 
-def test_curves_mean_ci_table_and_files(tmp_path, capsys):
+def test_curves_mean_range_table_and_files(tmp_path, capsys):
     finals = {"scaleac": [100.0, 200.0, 300.0], "redq": [50.0, 60.0, 70.0]}
     for method, last in finals.items():
         for seed, value in enumerate(last, start=1):
@@ -203,7 +203,8 @@ def test_curves_mean_ci_table_and_files(tmp_path, capsys):
     scaleac_cell, redq_cell = cells["scaleac"], cells["redq"]
     assert scaleac_cell.startswith("200 [") and scaleac_cell.endswith("(n=3)")
     low, high = (float(x) for x in scaleac_cell.split("[")[1].split("]")[0].split(","))
-    assert 100 <= low < 200 < high <= 300  # the bootstrap interval of the mean of three seeds
+    assert (low, high) == (100, 300)  # the seeds' range, as the header says
+    assert "[seeds' min, max]" in next(line for line in text if line.startswith("**"))
     assert redq_cell.startswith("60 [")
     meta = json.loads((tmp_path / "fig" / "curves.json").read_text())
     assert meta["seeds"] == [1, 2, 3] and meta["commits"] == ["abc"] and "plot_command" in meta
@@ -233,13 +234,14 @@ def test_published_reference_curves_are_drawn_beside_the_runs(tmp_path, capsys):
     assert meta["references"] == [str(reference)] and meta["seeds"] == [1, 2]  # the provenance is ours
 
 
-def test_mean_and_ci_by_bootstrap():
-    values = np.array([[1.0, 10.0], [2.0, 10.0], [3.0, 10.0], [4.0, 10.0]])
-    mean, low, high = plot.mean_and_ci(values)
+def test_mean_and_range_over_seeds():
+    values = np.array([[1.0, 10.0], [2.0, 10.0], [4.0, 10.0], [3.0, 10.0]])
+    mean, low, high = plot.mean_and_range(values)
     np.testing.assert_allclose(mean, [2.5, 10.0])
-    assert 1.0 <= low[0] < 2.5 < high[0] <= 4.0 and low[1] == high[1] == 10.0
-    single = plot.mean_and_ci(values[:1])
-    assert single[1][0] == single[2][0] == 1.0  # one seed: no interval to draw
+    np.testing.assert_allclose(low, [1.0, 10.0])
+    np.testing.assert_allclose(high, [4.0, 10.0])
+    single = plot.mean_and_range(values[:1])
+    assert single[1][0] == single[2][0] == 1.0  # one seed: no band to draw
 
 
 def test_final_vs_rr_ablation_sensitivity_and_iqm(tmp_path, capsys):

@@ -345,8 +345,9 @@ def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[tor
     """Uniform integers in [0, size), `size` a device tensor: no host sync, so it runs inside a CUDA
     graph while the buffer grows. 62 random bits modulo size favour no index by more than
     size / 2^62 (2e-12 at 10^7 transitions); float32 `rand() * size` favours some by ~6% at 10^6."""
-    bits = torch.randint(0, 2**RANDOM_BITS, (batch_size,), device=size.device, generator=generator)
-    return bits % size
+    device = size.device if generator is None else generator.device  # a CPU generator: portable state
+    bits = torch.randint(0, 2**RANDOM_BITS, (batch_size,), device=device, generator=generator)
+    return bits.to(size.device) % size
 
 
 class FrameReplayBuffer:
@@ -696,7 +697,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                            act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)
     schedule = UpdateSchedule(args)
     # measurements draw their replay samples from their own generator: measuring never changes the run
-    measure_rng = torch.Generator(device=device).manual_seed(args.seed + MEASURE_SEED_OFFSET)
+    measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)  # on the CPU: resumable anywhere
     counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
     if checkpoint:
         load_schedule_state(schedule, checkpoint["schedule"])
@@ -706,13 +707,23 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
     critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
     log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
     checkpoints = Checkpoints(args, run_dir, global_step)
+    # the frame-axis tags logged at frames past the checkpoint's step: a resumed log purges every tag
+    # from that step on, so they are kept and logged again
+    by_frame = checkpoint.get("by_frame", []) if checkpoint else []
+    for tag, frame, value in by_frame:
+        log.scalars({tag: value}, frame)
+
+    def log_by_frame(tag: str, value: float, frames: int) -> None:
+        log.scalars({tag: value}, frames)
+        by_frame.append([tag, frames, float(value)])
 
     def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
+        by_frame[:] = [event for event in by_frame if event[1] > global_step]
         checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
             global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, episode=episode,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
-            needs_reset=True), schedule=schedule_state(schedule))
+            needs_reset=True), schedule=schedule_state(schedule), by_frame=by_frame)
         log.checkpoint(checkpoints.path, global_step)
 
     with log, stop_signals() as stop:
@@ -734,7 +745,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
             if needs_reset:
                 episode += 1
                 log.episode(episodic_return, episodic_length, global_step)
-                log.scalars({"charts/episodic_return_by_frame": episodic_return}, frames_done)
+                log_by_frame("charts/episodic_return_by_frame", episodic_return, frames_done)
                 if schedule.on_episode_end(episode, agent, global_step):  # Adaptive RR switched its ratio now
                     log.scalars({"charts/adaptive_rr_switch_step": global_step,
                                  "charts/adaptive_rr_switch_frame": frames_done}, global_step)
@@ -766,7 +777,7 @@ def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = N
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
                                            global_step, frames)
-                log.scalars({"eval/episodic_return_by_frame": last_eval}, frames_done)
+                log_by_frame("eval/episodic_return_by_frame", last_eval, frames_done)
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
@@ -1334,30 +1345,29 @@ def generator_state(rng) -> list:
     return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
 
 
-def rng_states(env, measure_rng: torch.Generator) -> dict:
-    """Python, NumPy and torch generators, the measurements' own generator, and the training env's
-    (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation."""
-    version, internal, gauss = random.getstate()
-    states = {"python": [version, list(internal), gauss], "numpy": generator_state(np.random), "torch": torch.get_rng_state(),
-              "measure": measure_rng.get_state(),
+def rng_states(env, measure_rng: torch.Generator, device) -> dict:
+    """torch's generators (CUDA's: the training device's only), the measurements' own generator, and
+    the training env's (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation.
+    Python's `random` and NumPy's global generator are seeded but never drawn in a run (tested)."""
+    states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
-    if torch.cuda.is_available():
-        states["cuda"] = torch.cuda.get_rng_state_all()
+    if device.type == "cuda":
+        states["cuda"] = torch.cuda.get_rng_state(device)
     if isinstance(env.unwrapped, PixelDMCEnv):
         states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
     return states
 
 
-def set_rng_states(states: dict, env, measure_rng: torch.Generator) -> None:
-    random.setstate((states["python"][0], tuple(states["python"][1]), states["python"][2]))
-    s = states["numpy"]
-    np.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
     torch.set_rng_state(states["torch"])
     if "measure" in states:  # checkpoints before the measurements had their own generator lack it
+        if states["measure"].numel() != measure_rng.get_state().numel():
+            raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
+                                  "CUDA by a version before the CPU generator); resume it on the device it ran on")
         measure_rng.set_state(states["measure"])
-    if "cuda" in states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(states["cuda"])
+    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA: the seeded CUDA generator
+        torch.cuda.set_rng_state(states["cuda"], device)
     env.unwrapped.np_random.bit_generator.state = states["env"]
     env.action_space.np_random.bit_generator.state = states["action_space"]
     if "dmc_task" in states:
@@ -1369,7 +1379,7 @@ def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) 
     """Agent, buffer and generators as the checkpoint left them; returns its counters."""
     load_agent_state(agent, checkpoint["agent"])
     load_buffer_state(rb, checkpoint["buffer"])
-    set_rng_states(checkpoint["rng"], env, measure_rng)
+    set_rng_states(checkpoint["rng"], env, measure_rng, rb.device)
     return checkpoint["run"]
 
 
@@ -1390,7 +1400,7 @@ class Checkpoints:
             raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
-                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng), "mid_episode": mid_episode,
+                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device), "mid_episode": mid_episode,
                          "run": counters, **extra}, self.path)
         if self.args.checkpoint_interval and counters["global_step"] >= self.next:
             self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval

@@ -49,39 +49,78 @@ def run_dir_of(cwd, exp_name):
     return path
 
 
+PIXEL = ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--max-episode-steps", "25",
+         "--checkpoint-interval", "40", "--hidden-dim", "32", "--feature-dim", "16", "--batch-size", "8",
+         "--replay-ratio", "1", "--num-critics", "3", "--shrink-perturb-interval", "35", "--eval-interval", "60",
+         "--eval-episodes", "1", "--dormant-interval", "30", "--log-interval", "10", "--num-threads", "1",
+         "--seed", "7", "--no-progress-bar", "--total-timesteps", "140"]
+STATE_TOTAL = ["--total-timesteps", "800"]
+# script, flags, the checkpoint counter that must show an event before the kill: the kill lands
+# where the state is rich (reset / S&P done, optimizer moments restarted, targets moved since)
+SIGKILL_CASES = {
+    "sac_rr-Hopper": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--reset-interval", "500", "--reset-check-interval", "100"],
+                      "reset_steps"),
+    "sac_rr-cartpole": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup", "--reset-interval", "500",
+                                      "--reset-check-interval", "100"], "reset_steps"),
+    "scaleac_state-Hopper": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--shrink-perturb-interval", "300",
+                                                  "--num-critics", "5"], "shrink_perturb_steps"),
+    "scaleac_state-cartpole": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup",
+                                                    "--shrink-perturb-interval", "300", "--num-critics", "5"],
+                               "shrink_perturb_steps"),
+    "scaleac_pixel-cartpole": ("scaleac_pixel.py", PIXEL, "shrink_perturb_steps"),
+}
+
+
+def kill_past_the_first_event(proc, run_glob, cwd, counter: str, timeout_s: float = 300.0) -> dict:
+    """Polls the run's checkpoint (each new version once) and SIGKILLs the run as soon as one holds
+    the first reset / S&P event; returns that checkpoint's counters."""
+    deadline, seen = time.time() + timeout_s, None
+    while time.time() < deadline and proc.poll() is None:
+        found = list(cwd.glob(run_glob))
+        if found and found[0].stat().st_mtime_ns != seen:
+            seen = found[0].stat().st_mtime_ns
+            run = torch.load(found[0], weights_only=True)["run"]
+            if run[counter]:
+                proc.send_signal(signal.SIGKILL)
+                proc.wait(timeout=60)
+                return run
+        time.sleep(0.01)
+    raise AssertionError(f"the run ended (rc {proc.poll()}) or timed out before a checkpoint held an event: "
+                         "make it longer")
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("script_name, extra", [("sac_rr.py", ["--reset-interval", "500", "--reset-check-interval", "100"]),
-                                                 ("scaleac_state.py", ["--shrink-perturb-interval", "300",
-                                                                       "--num-critics", "5"])])
-def test_sigkill_and_resume_is_bit_identical(tmp_path, script_path, script_name, extra):
-    script = script_path(script_name)
-    total = ["--total-timesteps", "1600"]
-    full = start(script, [*COMMON, *extra, *total, "--exp-name", "full"], tmp_path)
+@pytest.mark.parametrize("case", list(SIGKILL_CASES))
+def test_sigkill_past_an_event_and_resume_is_bit_identical(tmp_path, script_path, case, rendering):
+    """SIGKILL at a checkpoint that holds a reset (SR-SAC) or an S&P event, on MuJoCo and DMC state
+    and on pixels; the resumed run ends bit-identical to the run left alone: parameters, optimizer
+    state, replay contents, counters and every logged scalar."""
+    name, flags, counter = SIGKILL_CASES[case]
+    script = script_path(name)
+    full = start(script, [*flags, "--exp-name", "full"], tmp_path)
     assert full.wait(timeout=600) == 0, full.stderr.read()
 
-    killed = start(script, [*COMMON, *extra, *total, "--exp-name", "killed"], tmp_path)
-    deadline = time.time() + 300
-    while time.time() < deadline and not list((tmp_path / "runs").glob("*__killed__*/checkpoint.pt")):
-        time.sleep(0.02)
-    time.sleep(random.uniform(0.0, 1.0))  # an arbitrary step after the first checkpoint
-    assert killed.poll() is None, "the run ended before it could be killed: make it longer"
-    killed.send_signal(signal.SIGKILL)
-    killed.wait(timeout=60)
+    killed = start(script, [*flags, "--exp-name", "killed"], tmp_path)
+    at_kill = kill_past_the_first_event(killed, "runs/*__killed__*/checkpoint.pt", tmp_path, counter)
     killed_dir = run_dir_of(tmp_path, "killed")
-    step_at_kill = torch.load(killed_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"]
-    assert 0 < step_at_kill < 1600
+    assert torch.load(killed_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == at_kill["global_step"]
 
     resumed = start(script, ["--resume", str(killed_dir), "--no-progress-bar"], tmp_path)
     assert resumed.wait(timeout=600) == 0, resumed.stderr.read()
 
     tensors_full, state_full = agent_tensors(run_dir_of(tmp_path, "full") / "checkpoint.pt")
     tensors_resumed, state_resumed = agent_tensors(killed_dir / "checkpoint.pt")
-    assert state_resumed["run"]["global_step"] == 1600
+    assert state_resumed["run"] == state_full["run"]  # counters, the events' steps among them
+    assert len(state_full["run"][counter]) > len(at_kill[counter])  # an event after the kill, too
     assert tensors_full.keys() == tensors_resumed.keys()
     for key in tensors_full:
         assert torch.equal(tensors_full[key], tensors_resumed[key]), key
-    for key in ["obs", "actions", "rewards", "next_obs", "terminations"]:
-        assert torch.equal(state_full["buffer"][key], state_resumed["buffer"][key]), key
+    assert state_full["buffer"].keys() == state_resumed["buffer"].keys()
+    for key, value in state_full["buffer"].items():
+        if torch.is_tensor(value):
+            assert torch.equal(value, state_resumed["buffer"][key]), key
+        else:
+            assert value == state_resumed["buffer"][key], key
     # the logs: the same tags with the same (step, value) pairs, none missing or doubled
     scalars_full = read_scalars(str(run_dir_of(tmp_path, "full")))
     scalars_resumed = read_scalars(str(killed_dir))
@@ -173,6 +212,44 @@ def test_resume_refuses_another_script_env_or_flags(tmp_path, script_path):
                              "--num-threads", "1"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert torch.load(path, weights_only=True)["run"]["global_step"] == 280
+
+
+def test_a_cuda_sized_measurement_generator_is_refused_in_one_line(tmp_path):
+    """Across devices: the measurement generator is a CPU one (portable); a checkpoint holding a
+    CUDA generator's state (16 bytes, as one written on CUDA before the change would) is refused
+    with one message, not a traceback. No CUDA state is saved from a CPU run."""
+    out = sac_rr.train(tiny_sac())
+    state = torch.load(out["checkpoint_path"], weights_only=True)
+    assert state["rng"]["measure"].numel() == torch.Generator().get_state().numel() and "cuda" not in state["rng"]
+    state["rng"]["measure"] = torch.zeros(16, dtype=torch.uint8)
+    torch.save(state, out["checkpoint_path"])
+    with pytest.raises(sac_rr.CheckpointError, match="measurement generator is not a CPU one"):
+        sac_rr.train(tiny_sac(total_timesteps=280, resume=out["checkpoint_path"]))
+
+
+@pytest.mark.parametrize("module", [sac_rr, sa, px])
+def test_a_run_never_draws_from_pythons_or_numpys_global_generator(module, monkeypatch, tmp_path, rendering):
+    """Which is why checkpoints do not keep their states: after the seeding, a run with every
+    feature on (evaluations, dormant measurements, resets / S&P, a checkpoint) leaves both as seeded."""
+    seeded = {}
+    original = module.seed_everything
+
+    def seed_and_record(*a, **k):
+        original(*a, **k)
+        seeded.update(python=random.getstate(), numpy=np.random.get_state())
+
+    monkeypatch.setattr(module, "seed_everything", seed_and_record)
+    if module is px:
+        args = pixel_args(total_timesteps=70, eval_interval=35, eval_episodes=1, dormant_interval=20)
+    else:
+        extra = {"reset_interval": 40, "reset_check_interval": 20} if module is sac_rr else {"shrink_perturb_interval": 30}
+        args = module.Args(env_id="cartpole-swingup", total_timesteps=260, learning_starts=200, batch_size=16,
+                           hidden_dim=16, eval_interval=30, eval_episodes=1, dormant_interval=20, progress_bar=False,
+                           max_episode_steps=30, checkpoint_interval=50, **extra)
+    module.train(args, run_dir=str(tmp_path / "run"))
+    assert random.getstate() == seeded["python"]
+    now, then = np.random.get_state(), seeded["numpy"]
+    assert now[0] == then[0] and np.array_equal(now[1], then[1]) and now[2:] == then[2:]
 
 
 def test_a_crafted_pickle_is_not_executed(tmp_path):

@@ -8,14 +8,11 @@
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
-import contextlib
 import ctypes
 import importlib.util
-import io
 import math
 import os
 import random
-import re
 import signal
 import sys
 import time
@@ -538,10 +535,10 @@ class ScaleAC:
 # ---------------------------------------------------------------------------------------------
 # Training: Algorithm 1
 # ---------------------------------------------------------------------------------------------
-def train(args: Args, run_dir: Optional[str] = None, explicit: Optional[set] = None) -> dict:
+def train(args: Args, run_dir: Optional[str] = None) -> dict:
     """Runs (or resumes) one training run (Algorithm 1). Returns the agent, buffer and counters
-    (used by the tests). `explicit`: the flags named on the command line (None: all of `args`)."""
-    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir, explicit)  # appendix: checks, resume, seeds
+    (used by the tests)."""
+    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir)  # appendix: checks, resume, seeds
     env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
     eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, args.max_episode_steps)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -778,24 +775,13 @@ def fractional_replay_ratio(argv: list) -> Optional[str]:
 
 
 def parse_args(argv: list) -> Args:
-    """The flags, read by tyro. A flag it cannot read (unknown, a value of the wrong type or not
-    among the choices) is a ValueError of one line naming it and what it takes, from tyro's box of
-    text: a title line, then sections between rules: what is wrong, the flag's usage, --help."""
-    box = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(box):
-            args = tyro.cli(Args, args=argv)
-    except SystemExit as exit_:
-        if not exit_.code:  # --help
-            raise
-        text = re.sub("[\u2502\u256d\u256e\u2570\u256f]", "", box.getvalue()).strip().split("\n", 1)[-1]
-        rule = "^[\\s\u2500-]*[\u2500-]{3,}[\\s\u2500-]*$"  # a line of '-' or '\u2500'
-        sections = [" ".join(part.split()) for part in re.split(rule, text, flags=re.M)]
-        sections = [part for part in sections if part and not part.startswith("For full helptext")] or ["bad flags"]
-        usage = re.search(r"--[\w-]+ \S+", sections[1]) if len(sections) > 1 else None
-        hint = f" ({'did you mean' if 'Perhaps' in sections[1] else 'usage:'} {usage.group(0)})" if usage else ""
-        raise ValueError(sections[0].split(" Got errors:")[0] + hint) from None
-    sys.stderr.write(box.getvalue())  # a successful parse's warnings, if tyro had any
+    """The flags, read by tyro (its message names a flag it cannot read and what it takes). With
+    --resume the checkpoint's flags are the defaults: a flag typed now overrides one, and
+    `check_resume_flags` then refuses it unless it may change."""
+    args = tyro.cli(Args, args=argv)
+    if args.resume:
+        stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
+        args = tyro.cli(Args, args=argv, default=Args(**{k: v for k, v in stored.items() if k in vars(args)}))
     return args
 
 
@@ -867,13 +853,13 @@ def validate_args(args: Args) -> dict:
 # ---------------------------------------------------------------------------------------------
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
-def start_run(args: Args, run_dir: Optional[str], explicit: Optional[set]):
-    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (and, with
-    --resume, merged with the checkpoint's), the run directory made and writable, generators seeded."""
+def start_run(args: Args, run_dir: Optional[str]):
+    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (with
+    --resume, against the checkpoint's), the run directory made and writable, generators seeded."""
     checkpoint = None
-    if args.resume:  # the flags are checked as the run will use them: merged with the checkpoint's
+    if args.resume:
         checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
-        args = resume_args(args, checkpoint["args"], explicit)
+        check_resume_flags(args, checkpoint["args"])
         run_dir = os.path.dirname(checkpoint["path"])
     configure_rendering(args.capture_video)  # for the flags the run uses, before the checks import dm_control
     resolved = validate_args(args)
@@ -1241,7 +1227,7 @@ def load_checkpoint(path: str, script: str, device) -> dict:
     if not os.path.isfile(path):
         raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
     try:
-        state = torch.load(path, map_location=device, weights_only=True)
+        state = torch.load(path, map_location=device, weights_only=True, mmap=True)  # read as it is used
     except Exception as error:  # an unpickler refusal, a truncated file, ...
         first_line = (str(error).strip().splitlines() or [""])[0]
         raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
@@ -1252,28 +1238,14 @@ def load_checkpoint(path: str, script: str, device) -> dict:
     return state
 
 
-def explicit_flags(argv: list) -> set:
-    """Args fields named on the command line (so that a resumed run can tell them from defaults)."""
-    names = set()
-    for word in argv:
-        if word.startswith("--"):
-            flag = word[2:].split("=", 1)[0]
-            flag = flag[3:] if flag.startswith("no-") else flag
-            names.add(flag.replace("-", "_"))
-    return names
-
-
-def resume_args(args: Args, stored: dict, explicit: Optional[set]) -> Args:
-    """The checkpoint's Args, with the resumable flags given now. A flag named now (or any field,
-    when called from Python) that differs from the checkpoint is refused, naming each difference."""
-    current = vars(args)
-    named = set(current) if explicit is None else explicit & set(current)
-    differ = [f"--{k.replace('_', '-')} {current[k]!r} (checkpoint: {stored.get(k)!r})"
-              for k in sorted(named - RESUMABLE_FLAGS) if k in stored and current[k] != stored[k]]
+def check_resume_flags(args: Args, stored: dict) -> None:
+    """A flag that differs from the checkpoint's is refused, naming each difference, unless it may
+    change on resume (a flag newer than the checkpoint takes this run's value)."""
+    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
+              for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
-        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: {'; '.join(differ)}")
-    merged = {**stored, **{k: current[k] for k in RESUMABLE_FLAGS if k in named}}
-    return Args(**{k: merged.get(k, current[k]) for k in current})  # a flag newer than the checkpoint: this run's
+        raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
+                              f"{'; '.join(differ)}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1390,7 +1362,7 @@ if __name__ == "__main__":
         sys.exit(f"error: --replay-ratio must be an integer >= 1 here (got {fraction!r}); "
                  "fractional ratios (0.5 = one update every 2 env steps) are for scaleac_pixel.py")
     try:
-        train(parse_args(sys.argv[1:]), explicit=explicit_flags(sys.argv[1:]))
+        train(parse_args(sys.argv[1:]))
     except (ValueError, CheckpointError, NonFiniteError) as error:
         sys.exit(f"error: {error}")
     except KeyboardInterrupt as interrupt:  # SIGTERM / SIGINT: the checkpoint is written

@@ -22,7 +22,7 @@ SHARED = {
                                 "fractional_replay_ratio"]},
     **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "hyperparameter_table", "RunLog",
                               "CheckpointError", "NonFiniteError", "generator_state", "set_rng_states", "restore_run",
-                              "Checkpoints", "save_checkpoint", "load_checkpoint", "explicit_flags", "resume_args",
+                              "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
                               "non_finite_parameters", "check_finite", "CudaGraphed", "canonical_env_id", "parse_args",
                               "load_optimizer_state"]},
 }

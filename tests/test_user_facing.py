@@ -72,19 +72,31 @@ def test_track_without_wandb_names_the_extra(script, monkeypatch):
     ("scaleac_state.py", ["--replay-ratio", "0.5"], ["--replay-ratio", "scaleac_pixel.py"]),
     ("sac_rr.py", ["--replay-ratio=0.25"], ["--replay-ratio", "scaleac_pixel.py"]),
     ("scaleac_pixel.py", ["--batch-size", "512", "--buffer-size", "100"], ["--batch-size", "100"]),
-    # what tyro cannot read, folded from its box of text into one line
-    ("sac_rr.py", ["--hidden-dim", "abc"], ["--hidden-dim", "'abc'", "INT"]),
-    ("scaleac_state.py", ["--shrink-perturb-networks", "foo"], ["--shrink-perturb-networks", "'critic+actor'"]),
-    ("scaleac_state.py", ["--learning-starts", "x"], ["--learning-starts", "{None}|INT"]),
-    ("scaleac_pixel.py", ["--hiden-dim", "3"], ["--hiden-dim", "did you mean --hidden-dim INT"]),
-    ("scaleac_pixel.py", ["--seed"], ["--seed"]),
 ])
 def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, script_path, script, argv, words):
+    """What tyro cannot know (ranges, flags that contradict each other): our one line naming the flag."""
     result = subprocess.run([sys.executable, script_path(script), *argv], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)
     assert result.returncode != 0
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and all(word in lines[0] for word in words), result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("script, argv, words", [
+    ("sac_rr.py", ["--hidden-dim", "abc"], ["--hidden-dim", "abc", "INT"]),
+    ("scaleac_state.py", ["--shrink-perturb-networks", "foo"], ["--shrink-perturb-networks", "critic+actor"]),
+    ("scaleac_state.py", ["--learning-starts", "x"], ["--learning-starts"]),
+    ("scaleac_pixel.py", ["--hiden-dim", "3"], ["--hiden-dim", "--hidden-dim INT"]),
+    ("scaleac_pixel.py", ["--seed"], ["--seed"]),
+])
+def test_what_tyro_cannot_read_is_tyros_message_and_makes_nothing(tmp_path, script_path, script, argv, words):
+    """A wrong type, an unknown flag, a bad choice, a missing value: tyro's own message (CleanRL's
+    convention), which names the flag and what it takes; nothing is created."""
+    result = subprocess.run([sys.executable, script_path(script), *argv], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    assert all(word in result.stderr for word in words), result.stderr
     assert not (tmp_path / "runs").exists()
 
 

@@ -785,57 +785,51 @@ def parse_args(argv: list) -> Args:
     return args
 
 
+FLAG_RULES = [  # what each numeric flag must be
+    ("an integer >= 1", lambda v: v >= 1, ["num_critics", "replay_ratio", "policy_update_interval",
+                                           "shrink_perturb_interval", "total_timesteps", "batch_size", "buffer_size",
+                                           "hidden_dim", "eval_episodes", "log_interval", "max_episode_steps"]),
+    ("an integer >= 0", lambda v: v >= 0, ["learning_starts", "eval_interval", "dormant_interval",
+                                           "checkpoint_interval", "num_threads"]),
+    ("> 0", lambda v: v > 0, ["q_lr", "policy_lr", "alpha_lr", "init_temperature"]),
+    ("in [0, 1]", lambda v: 0 <= v <= 1, ["gamma", "rho", "shrink_perturb_alpha"]),
+    ("in [0, 1)", lambda v: 0 <= v < 1, ["dormant_tau"]),
+    (">= 0", lambda v: v >= 0, ["ras_low"]),
+    ("an integer >= 256", lambda v: v >= 256, ["dormant_batch_size"]),
+]
+
+
+def check_flag_rules(args, rules: list) -> None:
+    """Each rule: what its flags must be, the test, the flags; a flag whose type allows None passes as
+    None (a default resolved later). The choice flags are checked too (tyro checks them on the CLI only)."""
+    hints = get_type_hints(type(args))
+    choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
+               for name, kind in hints.items() if get_origin(kind) is Literal]
+    for allowed, ok, names in choices + rules:
+        for name in names:
+            value, optional = getattr(args, name), type(None) in get_args(hints[name])
+            if not (value is None and optional) and not ok(value):
+                raise ValueError(f"--{name.replace('_', '-')} must be {allowed}{' or None' if optional else ''} "
+                                 f"(got {value!r})")
+
+
+def require(ok: bool, flag: str, allowed: str, value) -> None:
+    if not ok:
+        raise ValueError(f"{flag} must be {allowed} (got {value!r})")
+
+
 def validate_args(args: Args) -> dict:
     """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
     resolved for the cross-flag checks: the run's only resolution of them."""
-
-    def require(ok: bool, flag: str, allowed: str, value) -> None:
-        if not ok:
-            raise ValueError(f"{flag} must be {allowed} (got {value!r})")
-
-    for name, kind in get_type_hints(Args).items():  # the choice flags: tyro checks them on the CLI only
-        if get_origin(kind) is Literal:
-            choices = get_args(kind)
-            require(getattr(args, name) in choices, "--" + name.replace("_", "-"), "one of " + ", ".join(choices),
-                    getattr(args, name))
-    require(args.num_critics >= 1, "--num-critics", "an integer >= 1", args.num_critics)
+    check_flag_rules(args, FLAG_RULES)
     require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
-    require(args.replay_ratio >= 1, "--replay-ratio", "an integer >= 1", args.replay_ratio)
-    require(args.policy_update_interval is None or args.policy_update_interval >= 1, "--policy-update-interval",
-            "an integer >= 1 or None (suite default)", args.policy_update_interval)
-    require(0.0 <= args.shrink_perturb_alpha <= 1.0, "--shrink-perturb-alpha", "in [0, 1]", args.shrink_perturb_alpha)
-    require(args.shrink_perturb_interval >= 1, "--shrink-perturb-interval", "an integer >= 1 (env steps)",
-            args.shrink_perturb_interval)
-    require(args.ras_low >= 0.0, "--ras-low", "in [0, --ras-high]", args.ras_low)
     require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
-    require(0.0 <= args.dormant_tau < 1.0, "--dormant-tau", "in [0, 1)", args.dormant_tau)
-    require(args.eval_episodes >= 1, "--eval-episodes", "an integer >= 1", args.eval_episodes)
-    require(args.eval_interval >= 0, "--eval-interval", "an integer >= 0 (0 = off)", args.eval_interval)
-    require(args.dormant_interval >= 0, "--dormant-interval", "an integer >= 0 (0 = off)", args.dormant_interval)
-    require(args.dormant_batch_size >= 256, "--dormant-batch-size", "an integer >= 256", args.dormant_batch_size)
-    require(args.total_timesteps >= 1, "--total-timesteps", "an integer >= 1", args.total_timesteps)
-    require(args.learning_starts is None or args.learning_starts >= 0, "--learning-starts",
-            "an integer >= 0 or None (suite default)", args.learning_starts)
-    require(args.batch_size >= 1, "--batch-size", "an integer >= 1", args.batch_size)
-    require(args.buffer_size >= 1, "--buffer-size", "an integer >= 1", args.buffer_size)
-    require(0.0 <= args.gamma <= 1.0, "--gamma", "in [0, 1]", args.gamma)
-    require(0.0 <= args.rho <= 1.0, "--rho", "in [0, 1]", args.rho)
-    require(args.init_temperature > 0.0, "--init-temperature", "> 0", args.init_temperature)
-    require(args.log_interval >= 1, "--log-interval", "an integer >= 1", args.log_interval)
-    require(args.max_episode_steps is None or args.max_episode_steps >= 1, "--max-episode-steps",
-            "an integer >= 1 or None", args.max_episode_steps)
-    require(args.num_threads >= 0, "--num-threads", "an integer >= 0", args.num_threads)
-    require(args.checkpoint_interval >= 0, "--checkpoint-interval", "an integer >= 0 (0 = off)", args.checkpoint_interval)
     require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
                                       and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
             args.run_name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-    require(args.hidden_dim >= 1, "--hidden-dim", "an integer >= 1", args.hidden_dim)
-    require(args.q_lr > 0, "--q-lr", "> 0", args.q_lr)
-    require(args.policy_lr > 0, "--policy-lr", "> 0", args.policy_lr)
-    require(args.alpha_lr > 0, "--alpha-lr", "> 0", args.alpha_lr)
     check_env_id(args.env_id)
     # what the flags mean together, with the suite defaults resolved
     resolved = suite_defaults(args)
@@ -994,14 +988,10 @@ class RunLog:
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """At every learning step; the first in this process starts the SPS clock and the bar's time
-        estimate afresh (the fast warm-up steps would make it promise far too early an end)."""
+        """At every learning step; the first in this process starts the SPS clock (the fast warm-up
+        steps are left out; the bar's estimate follows tqdm's moving average of the rate)."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
-            if not self.progress.disable:  # the estimate: the mean rate since this moment
-                steps_done, self.progress.smoothing = self.progress.n, 0
-                self.progress.reset(self.progress.total)
-                self.progress.initial = self.progress.n = self.progress.last_print_n = steps_done
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)

@@ -363,8 +363,9 @@ def make_plain_pixel(act_dim=4, size=2000, on_heap=False):
     return run
 
 
-def run_throughput(threads):
-    """sac_rr.py at replay ratio 1: env steps/s of raw stepping, of the loop without updates, of a whole run."""
+def run_throughput(threads, learning: int = 1500):
+    """sac_rr.py at replay ratio 1: env steps/s of raw stepping, of the loop without updates, of a
+    whole run with `learning` learning steps; and the updates that run made."""
     env = sac_rr.make_env("Hopper-v5", 0)
     env.reset(seed=0)
     steps, start = 3000, time.perf_counter()
@@ -380,11 +381,11 @@ def run_throughput(threads):
     # the loop without updates (a run must make one: its last step does; ~6 ms of the whole)
     sac_rr.train(sac_rr.Args(total_timesteps=steps, learning_starts=steps - 1, **common), run_dir=tempfile.mkdtemp())
     loop = steps / (time.perf_counter() - start)
-    learning = 1500
     start = time.perf_counter()
-    sac_rr.train(sac_rr.Args(total_timesteps=1000 + learning, learning_starts=1000, **common), run_dir=tempfile.mkdtemp())
+    out = sac_rr.train(sac_rr.Args(total_timesteps=1000 + learning, learning_starts=1000, **common),
+                       run_dir=tempfile.mkdtemp())
     whole = time.perf_counter() - start
-    return raw, loop, (1000 + learning) / whole, learning
+    return raw, loop, (1000 + learning) / whole, out["num_updates"]
 
 
 def serialized_bytes(state) -> int:

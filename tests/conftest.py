@@ -4,6 +4,9 @@ import sys
 # Headless rendering for the video and pixel tests; must be set before dm_control is imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+# deterministic cuBLAS needs its workspace set before the process's first cuBLAS call (torch checks
+# once), so here, before torch is imported: the scripts' own setting comes too late in a test process
+os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402

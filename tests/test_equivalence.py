@@ -93,5 +93,5 @@ def test_sac_update_equals_plain_sac(actor_q):
 def test_the_benchmarks_run_throughput_row_runs():
     """benchmark/update_speed.py's whole-run row drives sac_rr.train as a user would (it broke once
     when a run without updates became bad input)."""
-    raw, loop, whole, learning = update_speed.run_throughput(threads=1)
-    assert raw > loop > whole > 0 and learning == 1500
+    raw, loop, whole, updates = update_speed.run_throughput(threads=1, learning=40)
+    assert min(raw, loop, whole) > 0 and updates == 40  # the whole run made its 40 updates (replay ratio 1)

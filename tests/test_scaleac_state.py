@@ -232,19 +232,60 @@ def test_update_counts_in_a_run():
 # ------------------------------------------------------------------------------------------
 # The dormant metric is the same in both scripts
 # ------------------------------------------------------------------------------------------
-def test_dormant_metric_matches_sac_rr():
+def hand_dormant(layers: list, tau: float):
+    """Eq. (5) from scratch in float64 NumPy: a neuron's mean |activation| over the batch, divided by
+    its layer's mean; pooled fraction <= tau over all layers, and each layer's."""
+    flags = []
+    for a in layers:  # [..., B, H]
+        score = np.abs(a).mean(axis=-2)
+        flags.append(score / (score.mean(axis=-1, keepdims=True) + 1e-9) <= tau)
+    return sum(int(f.sum()) for f in flags) / sum(f.size for f in flags), [float(f.mean()) for f in flags]
+
+
+def hand_critic_activations(qf, obs, actions):
+    x = np.concatenate([obs, actions], axis=-1)
+    w1, b1, w2, b2 = (t.detach().double().numpy() for t in (qf.fc1.weight, qf.fc1.bias, qf.fc2.weight, qf.fc2.bias))
+    h1 = np.maximum(np.einsum("bi,nio->nbo", x, w1) + b1, 0.0)
+    return [h1, np.maximum(np.einsum("nbi,nio->nbo", h1, w2) + b2, 0.0)]
+
+
+def hand_actor_activations(actor, obs):
+    h1 = np.maximum(obs @ actor.fc1.weight.detach().double().numpy().T + actor.fc1.bias.detach().double().numpy(), 0)
+    return [h1, np.maximum(h1 @ actor.fc2.weight.detach().double().numpy().T + actor.fc2.bias.detach().double().numpy(),
+                           0)]
+
+
+@pytest.mark.parametrize("module", [sa, sac_rr])
+def test_logged_dormant_ratios_are_those_of_the_online_critics_and_the_actor_on_obs(module):
+    """agent.dormant(sample) against Eq. (5) computed from scratch on the online critics' and the
+    actor's hidden activations at (obs, actions): per network and per layer. Neurons are silenced
+    differently in the online critics, the target critics and the actor, and obs != next_obs, so
+    measuring the targets, scoring next_obs or swapping actor and critic would give other values."""
     torch.manual_seed(0)
-    critic_a = sa.EnsembleCritic(3, 6, 2, 32)
-    critic_b = sac_rr.EnsembleCritic(3, 6, 2, 32)
-    critic_b.load_state_dict(critic_a.state_dict())
+    if module is sa:
+        agent = module.ScaleAC(6, 2, -np.ones(2), np.ones(2), tiny_args(num_critics=3), torch.device("cpu"), -1.0)
+    else:
+        agent = module.SAC(6, 2, -np.ones(2), np.ones(2), sac_rr.Args(hidden_dim=32), torch.device("cpu"))
     with torch.no_grad():
-        critic_a.fc1.bias[:, :, :8] = -50.0
-        critic_b.fc1.bias[:, :, :8] = -50.0
-    obs, act = torch.randn(256, 6), torch.randn(256, 2)
-    for tau in [0.0, 0.01, 0.1, 0.5]:
-        assert sa.dormant_ratios(critic_a.hidden_activations(obs, act), tau) == sac_rr.dormant_ratios(
-            critic_b.hidden_activations(obs, act), tau)
-    assert sa.dormant_ratios(critic_a.hidden_activations(obs, act), 0.01)[1][0] >= 0.25
+        agent.qf.fc1.bias[:, :, :8] = -50.0  # online critics: 8 of 32 first-layer neurons silent
+        agent.qf_target.fc2.bias[:, :, :16] = -50.0  # target critics: half the second layer
+        agent.actor.fc2.bias[:4] = -50.0  # actor: 4 second-layer neurons
+    g = torch.Generator().manual_seed(1)
+    data = {"obs": torch.randn(256, 6, generator=g), "actions": torch.rand(256, 2, generator=g) * 2 - 1,
+            "next_obs": 5.0 + torch.randn(256, 6, generator=g)}
+    tau = 0.1
+    out = agent.dormant(data, tau)
+    obs, actions = data["obs"].double().numpy(), data["actions"].double().numpy()
+    critic, critic_layers = hand_dormant(hand_critic_activations(agent.qf, obs, actions), tau)
+    actor, actor_layers = hand_dormant(hand_actor_activations(agent.actor, obs), tau)
+    assert out["dormant/critic"] == critic and out["dormant/actor"] == actor
+    assert [out["dormant/critic_layer1"], out["dormant/critic_layer2"]] == critic_layers
+    assert [out["dormant/actor_layer1"], out["dormant/actor_layer2"]] == actor_layers
+    # the bugs named above would be seen: each wrong input gives other values
+    assert hand_dormant(hand_critic_activations(agent.qf_target, obs, actions), tau)[1] != critic_layers
+    assert hand_dormant(hand_critic_activations(agent.qf, data["next_obs"].double().numpy(), actions), tau) != (
+        critic, critic_layers)
+    assert actor != critic
 
 
 # ------------------------------------------------------------------------------------------

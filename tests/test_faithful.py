@@ -314,6 +314,28 @@ def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering
     assert len(calls) == 1 and {key: out["resolved"][key] for key in expected} == expected
 
 
+def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path, rendering):
+    """DrQ-v2's linear(1.0, 0.1, duration) std over agent steps; the loop sets it every step (the
+    std of a run's last step), and act() adds unclipped Gaussian noise of that std to mu(s)."""
+    assert [px.std_schedule(t, 1000) for t in (0, 250, 500, 1000, 5000)] == pytest.approx([1.0, 0.775, 0.55, 0.1, 0.1])
+    durations = []
+    real = px.std_schedule
+    monkeypatch.setattr(px, "std_schedule", lambda step, duration, *a: durations.append(duration) or real(step, 90))
+    out = px.train(pixel_args(total_timesteps=45, env_id="cartpole-swingup"), run_dir=str(tmp_path / "run"))
+    assert set(durations) == {100_000} and len(durations) == 45  # cartpole-swingup is easy: 100k; every step
+    agent = out["agent"]
+    assert float(agent.std) == pytest.approx(real(45, 90))  # 0.55
+    torch.manual_seed(0)
+    obs = np.random.default_rng(0).integers(0, 256, (9, 84, 84), dtype=np.uint8)
+    with torch.no_grad():
+        agent.std.fill_(0.2)
+        mu = agent.act(obs, deterministic=True)
+        noise = np.stack([agent.act(obs) for _ in range(2000)]) - mu
+    assert np.all(np.abs(mu) < 0.6)  # away from the bounds, so the clamp into (-1, 1) cuts nothing
+    assert noise.std() == pytest.approx(0.2, rel=0.05) and abs(noise.mean()) < 0.02
+    assert np.abs(noise).max() > 0.3  # unclipped: the target's clip (0.3) is not applied when acting
+
+
 def test_drqv2_task_overrides_and_difficulty():
     walker = px.task_defaults(px.Args(env_id="walker-stand"))
     assert (walker["n_step"], walker["batch_size"], walker["difficulty"], walker["std_schedule_steps"]) == (
@@ -655,7 +677,7 @@ class PlainDrQv2:
         clamped = torch.clamp(x, -1.0 + 1e-6, 1.0 - 1e-6)
         return x - x.detach() + clamped.detach()  # DrQ-v2's TruncatedNormal: gradient straight through
 
-    def update(self, obs, next_obs, batch, std, clip, eps_target, eps_actor, tau):
+    def update(self, obs, next_obs, batch, std, clip, eps_target, eps_actor, tau, actor_q="min"):
         h = self.encoder(obs)
         with torch.no_grad():
             next_h = self.encoder(next_obs)
@@ -672,7 +694,7 @@ class PlainDrQv2:
         h = h.detach()  # the actor sees detached features
         action = self.policy_action(self.actor, h, std, clip, eps_actor)
         q1, q2 = self.q(self.critic, h, action)
-        actor_loss = -torch.min(q1, q2).mean()
+        actor_loss = -(torch.min(q1, q2) if actor_q == "min" else (q1 + q2) / 2).mean()  # DrQ-v2: min
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -681,9 +703,11 @@ class PlainDrQv2:
                 p_target.copy_(tau * p + (1 - tau) * p_target)
 
 
-def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch):
+@pytest.mark.parametrize("actor_q", ["min", "mean"])
+def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch, actor_q):
+    """DrQ-v2's update (actor on the min of its twin Q) and ScaleAC's default (their mean)."""
     torch.manual_seed(0)
-    args = pixel_args(num_critics=2, num_min_critics=2, actor_q="min", batch_size=16, hidden_dim=32, feature_dim=8)
+    args = pixel_args(num_critics=2, num_min_critics=2, actor_q=actor_q, batch_size=16, hidden_dim=32, feature_dim=8)
     resolved = px.task_defaults(args)
     ours = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), resolved)
     ours.std.fill_(0.6)
@@ -709,7 +733,7 @@ def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch):
         assert not queue_shifts and not queue_noise  # both shifts and both noises were used
         obs = px_random_shift(batch["obs"].float(), 4, shifts[0])
         next_obs = px_random_shift(batch["next_obs"].float(), 4, shifts[1])
-        plain.update(obs, next_obs, batch, 0.6, args.std_clip, noises[0], noises[1], args.tau)
+        plain.update(obs, next_obs, batch, 0.6, args.std_clip, noises[0], noises[1], args.tau, actor_q)
         monkeypatch.undo()
     tol = dict(rtol=1e-4, atol=1e-5)
     for a, b in zip(ours.encoder.parameters(), plain.encoder.parameters()):

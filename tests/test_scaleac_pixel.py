@@ -347,3 +347,59 @@ def test_smoke_drqv2_and_adaptive_rr_presets(rendering):
     assert out["adaptive_rr_switch"] == 25
     assert out["num_updates"] == 2 + 56 * 2
     assert "charts/adaptive_rr_switch_step" in read_scalars(out["run_dir"])
+
+
+@pytest.mark.parametrize("targets, optimizer", [("shrink", "keep"), ("keep", "reset")])
+def test_pixel_shrink_perturb_options_for_targets_and_optimizer(targets, optimizer):
+    """--shrink-perturb-targets: the target critic is moved towards phi_0 as the critic (shrink) or
+    left as it is (keep); --shrink-perturb-optimizer: Adam's moments and step counts of the moved
+    networks restart from zero (reset) or are kept (keep). Eq. (6)-(7) computed independently."""
+    from conftest import fill_pixel_buffer
+
+    torch.manual_seed(0)
+    args = tiny_args(shrink_perturb_targets=targets, shrink_perturb_optimizer=optimizer, shrink_perturb_alpha=0.6,
+                     num_critics=3, batch_size=8, hidden_dim=16, feature_dim=8)
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
+    step = px.make_update_step(agent, rb, args, with_actor=True)
+    for _ in range(3):
+        step()
+    networks = {**agent.networks(), "critic_target": agent.critic_target}
+    before = {name: [p.detach().clone() for p in net.parameters()] for name, net in networks.items()}
+    moments = {name: [v.clone() for state in opt.state.values() for v in state.values() if torch.is_tensor(v)]
+               for name, opt in agent.optimizers().items()}
+    assert all(any(v.abs().sum() > 0 for v in vs) for vs in moments.values())  # the updates made moments
+    agent.shrink_perturb("encoder+critic+actor")
+    for name, net in networks.items():
+        initial = agent.initial_params["critic" if name == "critic_target" else name]
+        expected = before[name] if name == "critic_target" and targets == "keep" else [
+            0.6 * p + 0.4 * p0 for p, p0 in zip(before[name], initial)]
+        for p, e in zip(net.parameters(), expected):
+            torch.testing.assert_close(p, e, rtol=0, atol=1e-6)
+    for name, opt in agent.optimizers().items():
+        now = [v for state in opt.state.values() for v in state.values() if torch.is_tensor(v)]
+        if optimizer == "reset":
+            assert all(int(torch.count_nonzero(v)) == 0 for v in now), name
+        else:
+            assert all(torch.equal(v, w) for v, w in zip(now, moments[name])), name
+
+
+def test_pixel_policy_update_interval_follows_line_14(monkeypatch, tmp_path, rendering):
+    """Line 14 with T_theta = 2 at replay ratio 5: actor and temperature on the 2nd, 4th and last
+    critic update of each agent step, in that order."""
+    calls, real = [], px.make_update_step
+
+    def counted(agent, rb, args, with_actor=True):
+        step = real(agent, rb, args, with_actor)
+
+        def run():
+            calls.append(with_actor)
+            return step()
+
+        return run
+
+    monkeypatch.setattr(px, "make_update_step", counted)
+    out = px.train(tiny_args(total_timesteps=44, learning_starts=40, replay_ratio=5.0, policy_update_interval=2),
+                   run_dir=str(tmp_path / "run"))
+    assert out["num_updates"] == 20 and out["actor_updates"] == 12
+    assert calls == [False, True, False, True, True] * 4

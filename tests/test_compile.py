@@ -15,6 +15,24 @@ def inductor_uses_torch_random():
         yield
 
 
+def optimizer_tensors(optimizers) -> list:
+    return [v for opt in optimizers for state in opt.state.values() for v in state.values() if torch.is_tensor(v)]
+
+
+def assert_state_agents_close(eager, compiled) -> None:
+    """Every network (actor too), the temperature, and every Adam moment and step count. Adam
+    divides by sqrt(v): fp32 rounding differences of ~1e-7 can move a weight by up to lr."""
+    for name in ["qf", "actor", "qf_target"]:
+        for p, q in zip(getattr(eager, name).parameters(), getattr(compiled, name).parameters()):
+            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(compiled.log_alpha, eager.log_alpha, rtol=1e-5, atol=1e-6)
+    opts = [[agent.q_optimizer, agent.actor_optimizer, agent.alpha_optimizer] for agent in (eager, compiled)]
+    moments_e, moments_c = optimizer_tensors(opts[0]), optimizer_tensors(opts[1])
+    assert len(moments_e) == len(moments_c) > 0
+    for m, n in zip(moments_e, moments_c):
+        torch.testing.assert_close(n, m, rtol=1e-3, atol=1e-6)
+
+
 def build_scaleac(compile_flag):
     torch.manual_seed(0)
     args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3, policy_update_interval=2,
@@ -43,10 +61,7 @@ def test_compiled_scaleac_update_matches_eager(inductor_uses_torch_random):
     stats_c = env_steps(compiled, rb_c, args_c)
     torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
-    # Adam divides by sqrt(v): fp32 rounding differences of ~1e-7 can move a weight by up to lr
-    for module_e, module_c in [(eager.qf, compiled.qf), (eager.actor, compiled.actor), (eager.qf_target, compiled.qf_target)]:
-        for p, q in zip(module_e.parameters(), module_c.parameters()):
-            torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
+    assert_state_agents_close(eager, compiled)
 
 
 @pytest.mark.slow
@@ -64,8 +79,8 @@ def test_compiled_sac_update_matches_eager(inductor_uses_torch_random):
         agents.append((agent, stats))
     (eager, stats_e), (compiled, stats_c) = agents
     torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
-    for p, q in zip(eager.qf.parameters(), compiled.qf.parameters()):
-        torch.testing.assert_close(q, p, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
+    assert_state_agents_close(eager, compiled)
 
 
 @pytest.mark.slow
@@ -96,3 +111,10 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
             torch.testing.assert_close(q, p, rtol=0, atol=bound)
             far, total = far + int((q - p).abs().gt(1e-5).sum()), total + p.numel()
         assert far / total < 0.001, name  # and only a handful of the network's weights get there
+    moments_e = optimizer_tensors(eager.optimizers().values())
+    moments_c = optimizer_tensors(compiled.optimizers().values())
+    assert len(moments_e) == len(moments_c) > 0
+    # step counts equal; each moment within 5% of its tensor's scale (measured: up to 1.1% after 3
+    # updates, the conv gradients being taken at weights that already differ by up to 2 lr)
+    for m, n in zip(moments_e, moments_c):
+        assert (n - m).abs().max() <= 5e-2 * m.abs().max(), (float((n - m).abs().max()), float(m.abs().max()))

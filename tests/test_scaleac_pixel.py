@@ -403,3 +403,55 @@ def test_pixel_policy_update_interval_follows_line_14(monkeypatch, tmp_path, ren
                    run_dir=str(tmp_path / "run"))
     assert out["num_updates"] == 20 and out["actor_updates"] == 12
     assert calls == [False, True, False, True, True] * 4
+
+
+def test_adaptive_rr_fau_is_the_share_of_active_q_head_units_on_the_minibatch(monkeypatch):
+    """The FAU a critic update adds: the fraction of positive units of the Q heads' two hidden
+    layers (not the trunk's features) on that update's minibatch, computed here from the weights
+    before the update."""
+    import copy
+
+    from conftest import fill_pixel_buffer
+
+    torch.manual_seed(0)
+    args = tiny_args(adaptive_rr=True, num_critics=3, batch_size=16, hidden_dim=16, feature_dim=8)
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    with torch.no_grad():
+        agent.critic.fc1.bias[:, :, :5] -= 30.0  # some units off, so the share is not trivially 1/2
+    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
+    batch = rb.sample(16, torch.Generator().manual_seed(3))
+    monkeypatch.setattr(px.FrameReplayBuffer, "sample", lambda self, b, gen=None: batch)
+    monkeypatch.setattr(px, "random_shift", lambda images, pad=4, shifts=None: images.float())
+    before = copy.deepcopy(agent)
+    px.make_update_step(agent, rb, args, with_actor=False)()
+    with torch.no_grad():
+        features = before.critic.trunk(before.encoder(batch["obs"].float()).flatten(1))
+        x = torch.cat([features, batch["actions"]], dim=-1)
+        h1 = torch.relu(torch.einsum("bi,nio->nbo", x, before.critic.fc1.weight) + before.critic.fc1.bias)
+        h2 = torch.relu(torch.einsum("nbi,nio->nbo", h1, before.critic.fc2.weight) + before.critic.fc2.bias)
+    expected = float(((h1 > 0).sum() + (h2 > 0).sum()) / (h1.numel() + h2.numel()))
+    assert agent.fau_count == 0 and float(agent.fau_sum) == pytest.approx(expected, abs=1e-6)  # counted by the loop
+    with_features = float(((h1 > 0).sum() + (h2 > 0).sum() + (features > 0).sum())
+                          / (h1.numel() + h2.numel() + features.numel()))
+    assert abs(with_features - expected) > 1e-3  # counting the trunk's features would show
+
+
+def test_adaptive_rr_switches_in_a_run_at_the_first_check_within_the_gap(monkeypatch, tmp_path, rendering):
+    """A run that never switches (gap -1) records the FAU change at each check; a second run with the
+    gap set to the smallest of them switches exactly at that check's step, and not at an earlier one."""
+    checks, real = [], px.UpdateSchedule.on_episode_end
+
+    def recorded(self, episode, agent, global_step):
+        if episode % self.args.adaptive_rr_check_episodes == 0 and agent.fau_count > 0 and self.last_fau is not None:
+            checks.append((global_step, abs(agent.fau_sum.item() / agent.fau_count - self.last_fau)))
+        return real(self, episode, agent, global_step)
+
+    monkeypatch.setattr(px.UpdateSchedule, "on_episode_end", recorded)
+    flags = dict(num_critics=2, shrink_perturb=False, adaptive_rr=True, adaptive_rr_check_episodes=1,
+                 total_timesteps=125, learning_starts=20, max_episode_steps=25)
+    never = px.train(tiny_args(adaptive_rr_fau_gap=-1.0, **flags), run_dir=str(tmp_path / "never"))
+    assert never["adaptive_rr_switch"] is None and [step for step, _ in checks] == [25, 50, 75, 100, 125]
+    k = min(range(1, len(checks)), key=lambda i: checks[i][1])  # the smallest change after the first check
+    assert all(checks[i][1] > checks[k][1] for i in range(k))
+    switched = px.train(tiny_args(adaptive_rr_fau_gap=checks[k][1], **flags), run_dir=str(tmp_path / "switch"))
+    assert switched["adaptive_rr_switch"] == checks[k][0]

@@ -923,8 +923,10 @@ class RunLog:
         if resumed_at is None:  # the logged hyperparameters include the suite defaults actually used
             self.writer.add_text("hyperparameters",
                                  hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
-        self.progress = tqdm(total=args.total_timesteps, initial=resumed_at or 0, unit="step", dynamic_ncols=True,
-                             disable=None if args.progress_bar else True, file=sys.stdout)
+        # the bar of the warm-up; the first learning step replaces it (start_clock)
+        self.bar = dict(total=args.total_timesteps, unit="step", dynamic_ncols=True, file=sys.stdout,
+                        disable=None if args.progress_bar else True)
+        self.progress = tqdm(initial=resumed_at or 0, leave=False, **self.bar)
         self.lines = bool(self.progress.disable)  # no bar: print lines instead
         self.run_name, self.track = os.path.basename(run_dir), args.track
         self.postfix = {}
@@ -963,10 +965,15 @@ class RunLog:
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """At every learning step; the first in this process starts the SPS clock (the fast warm-up
-        steps are left out; the bar's estimate follows tqdm's moving average of the rate)."""
+        """At every learning step; the first in this process starts the SPS clock and a new bar whose
+        estimate is its mean rate since then: the warm-up's fast steps would promise too early an end."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
+            if not self.progress.disable:
+                from tqdm import tqdm
+
+                self.progress.close()
+                self.progress = tqdm(initial=step - 1, smoothing=0, postfix=self.postfix, **self.bar)
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)

@@ -321,8 +321,9 @@ def test_sac_learns_inverted_pendulum():
 
 
 def test_progress_bar_estimates_the_time_left_from_the_learning_steps(tmp_path, monkeypatch):
-    """The warm-up's random steps are a thousand times faster than learning steps: the bar's estimate
-    of the time left is the mean rate since learning started, not one the warm-up inflates."""
+    """The warm-up's random steps are a thousand times faster than learning steps: at the first
+    learning step the bar is replaced by one that starts counting there, with tqdm's mean rate
+    (smoothing 0), so its estimate of the time left comes from learning steps only."""
     import io
 
     class Terminal(io.StringIO):
@@ -330,22 +331,19 @@ def test_progress_bar_estimates_the_time_left_from_the_learning_steps(tmp_path, 
             return True
 
     monkeypatch.setattr(sys, "stdout", Terminal())
-    clock = [0.0]
     args = tiny_args(total_timesteps=2000, progress_bar=True)
     log = sac_rr.RunLog(args, str(tmp_path), {}, resumed_at=None)
     assert not log.progress.disable and not log.lines
-    log.progress._time = lambda: clock[0]
-    log.progress.start_t = log.progress.last_print_t = 0.0
-    for _ in range(1000):  # the warm-up: 1 ms a step
-        clock[0] += 0.001
+    warmup = log.progress
+    for _ in range(1000):
         log.step()
     log.start_clock(1001)
-    for _ in range(10):  # learning: 1 s a step
-        clock[0] += 1.0
+    assert log.progress is not warmup and warmup.disable  # the warm-up's bar is closed
+    for _ in range(10):
         log.step()
+    log.start_clock(1011)  # later learning steps keep the bar
     state = log.progress.format_dict
-    rate = state["rate"] or (state["n"] - state["initial"]) / state["elapsed"]
-    assert 900 < (state["total"] - state["n"]) / rate < 1100  # 990 steps left at 1 step/s
+    assert (state["initial"], state["n"], state["total"]) == (1000, 1010, 2000) and log.progress.smoothing == 0
     log.progress.close()
     log.writer.close()
 

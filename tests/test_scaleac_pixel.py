@@ -455,3 +455,60 @@ def test_adaptive_rr_switches_in_a_run_at_the_first_check_within_the_gap(monkeyp
     assert all(checks[i][1] > checks[k][1] for i in range(k))
     switched = px.train(tiny_args(adaptive_rr_fau_gap=checks[k][1], **flags), run_dir=str(tmp_path / "switch"))
     assert switched["adaptive_rr_switch"] == checks[k][0]
+
+
+def test_logged_dormant_ratios_are_those_of_encoder_critic_and_actor_on_obs():
+    """agent.dormant(sample) against Eq. (5) computed from scratch in float64 on the encoder's conv
+    layers (a channel is a neuron), the critic's trunk and heads and the actor's trunk and layers, at
+    (obs, actions): per network and per layer. Units are silenced differently in each network and
+    in the target critic, and next_obs differs from obs, so a swap would show."""
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    args = tiny_args(num_critics=3, hidden_dim=16, feature_dim=8)
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    with torch.no_grad():
+        agent.encoder.convs[1].bias[:4] = -50.0
+        agent.critic.fc1.bias[:, :, :5] = -50.0
+        agent.critic_target.fc2.bias[:, :, :8] = -50.0
+        agent.actor.fc2.bias[:3] = -50.0
+    g = torch.Generator().manual_seed(1)
+    data = {"obs": torch.randint(0, 256, (64, 9, 32, 32), generator=g, dtype=torch.uint8),
+            "next_obs": torch.randint(0, 256, (64, 9, 32, 32), generator=g, dtype=torch.uint8),
+            "actions": torch.rand(64, 2, generator=g) * 2 - 1}
+    tau = 0.1
+    out = agent.dormant(data, tau)
+
+    def d(t):
+        return t.detach().double()
+
+    def ratios(layers):
+        flags = []
+        for a in layers:
+            score = a.abs().mean(dim=(0, 2, 3)) if a.dim() == 4 else a.abs().mean(dim=-2)
+            flags.append(score / (score.mean(dim=-1, keepdim=True) + 1e-9) <= tau)
+        return sum(int(f.sum()) for f in flags) / sum(f.numel() for f in flags), [float(f.float().mean()) for f in flags]
+
+    def trunk(module, h):
+        linear, norm = module.trunk[0], module.trunk[1]
+        x = h @ d(linear.weight).T + d(linear.bias)
+        return torch.tanh(F.layer_norm(x, x.shape[-1:], d(norm.weight), d(norm.bias), norm.eps))
+
+    with torch.no_grad():
+        h, encoder = data["obs"].double() / 255.0 - 0.5, []
+        for conv in agent.encoder.convs:
+            h = torch.relu(F.conv2d(h, d(conv.weight), d(conv.bias), stride=conv.stride))
+            encoder.append(h)
+        flat = h.flatten(1)
+        feats = trunk(agent.critic, flat)
+        x = torch.cat([feats, data["actions"].double()], dim=-1)
+        c1 = torch.relu(torch.einsum("bi,nio->nbo", x, d(agent.critic.fc1.weight)) + d(agent.critic.fc1.bias))
+        c2 = torch.relu(torch.einsum("nbi,nio->nbo", c1, d(agent.critic.fc2.weight)) + d(agent.critic.fc2.bias))
+        afeats = trunk(agent.actor, flat)
+        a1 = torch.relu(afeats @ d(agent.actor.fc1.weight).T + d(agent.actor.fc1.bias))
+        a2 = torch.relu(a1 @ d(agent.actor.fc2.weight).T + d(agent.actor.fc2.bias))
+    for name, layers in [("encoder", encoder), ("critic", [feats, c1, c2]), ("actor", [afeats, a1, a2])]:
+        total, per_layer = ratios(layers)
+        assert out[f"dormant/{name}"] == total, name
+        assert [out[f"dormant/{name}_layer{i + 1}"] for i in range(len(layers))] == per_layer, name
+    assert out["dormant/critic"] != out["dormant/actor"]

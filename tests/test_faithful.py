@@ -890,3 +890,60 @@ def test_pixel_loop_terminations_and_truncations(monkeypatch, rendering):
         else:
             assert d == pytest.approx(0.99 ** k), slot  # truncation or mid-episode: gamma^k
     assert any(rb.episode_ends[s] and not rb.terminations[s] for s in range(rb.size))  # truncations seen too
+
+
+def recorded_dormant(module, cls, monkeypatch) -> list:
+    """Every agent.dormant call of a run: (the agent's parameters then, the sample, the result)."""
+    calls, real = [], cls.dormant
+
+    def record(self, data, tau):
+        out = real(self, data, tau)
+        params = {name: [p.detach().clone() for p in m.parameters()] for name, m in
+                  [("actor", self.actor), ("qf", self.qf)]}
+        calls.append((params, {k: v.clone() for k, v in data.items()}, out))
+        return out
+
+    monkeypatch.setattr(cls, "dormant", record)
+    return calls
+
+
+def load_params(agent, params: dict) -> None:
+    with torch.no_grad():
+        for name, tensors in params.items():
+            for p, t in zip(getattr(agent, name).parameters(), tensors):
+                p.copy_(t)
+
+
+def test_sac_after_reset_dormant_is_a_fresh_agents_on_the_same_sample(monkeypatch):
+    """dormant/*_after_reset, logged at an SR-SAC reset, equals the ratios of an agent holding the
+    initial parameters on the same replay sample (and the *_before_reset ones those of the agent
+    before the reset)."""
+    calls = recorded_dormant(sac_rr, sac_rr.SAC, monkeypatch)
+    out = sac_rr.train(state_args(sac_rr, total_timesteps=160, learning_starts=100, replay_ratio=2, reset_interval=50,
+                                  reset_check_interval=30, dormant_interval=1000))
+    assert out["reset_steps"] == [150] and len(calls) == 2  # the pair at the reset, nothing else measured
+    (before_params, data, before), (after_params, data_after, after) = calls
+    assert all(torch.equal(data[k], data_after[k]) for k in data)  # one sample for both
+    fresh = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), out["agent"].args, torch.device("cpu"))
+    load_params(fresh, {name: out["agent"].initial_state[name] for name in ("actor", "qf")})
+    monkeypatch.undo()
+    assert after == fresh.dormant(data, 0.01)
+    load_params(fresh, before_params)
+    assert before == fresh.dormant(data, 0.01) and before != after
+
+
+def test_state_after_shrink_perturb_dormant_is_that_of_the_lerped_parameters(monkeypatch):
+    """dormant/*_after_shrink_perturb equals the ratios of the parameters alpha theta + (1 - alpha)
+    theta_0, computed here from the parameters recorded just before the event, on the same sample."""
+    calls = recorded_dormant(sa, sa.ScaleAC, monkeypatch)
+    out = sa.train(state_args(sa, total_timesteps=130, learning_starts=100, replay_ratio=2, num_critics=3,
+                              shrink_perturb_interval=120, shrink_perturb_alpha=0.5,
+                              shrink_perturb_networks="critic+actor", dormant_interval=1000))
+    assert out["shrink_perturb_steps"] == [120] and len(calls) == 2
+    (before_params, data, before), (_, _, after) = calls
+    monkeypatch.undo()
+    agent = out["agent"]
+    lerped = {name: [0.5 * p + 0.5 * p0 for p, p0 in zip(before_params[name], agent.initial_params[name])]
+              for name in ("actor", "qf")}
+    load_params(agent, lerped)
+    assert after == agent.dormant(data, 0.01) and before != after

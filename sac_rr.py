@@ -74,7 +74,7 @@ class Args:
     target_entropy: Optional[float] = None
     """entropy target of the temperature loss (None = suite default: REDQ's MBPO values on MuJoCo, -|A| where it has none; SR-SAC's -|A|/2 on DMC)"""
     actor_q: Literal["auto", "mean", "min"] = "auto"
-    """the critics' value in the actor loss, Eq. (2): their mean (REDQ's code, whose SAC is REDQ with N = M = 2) or min (SR-SAC's, CleanRL's); auto = mean on MuJoCo, min on DMC"""
+    """critics' value in Eq. (2)'s actor loss: mean (REDQ's code), min (SR-SAC's); auto: mean on MuJoCo, min on DMC"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
     """initialisation and log-sigma range of actor and critics: REDQ's (Xavier-uniform, log sigma clamped to [-20, 2]) or SR-SAC's (orthogonal of gain sqrt(2), log sigma squashed into [-10, 2]); auto = REDQ's on MuJoCo, SR-SAC's on DMC"""
     # SR-SAC
@@ -1110,8 +1110,9 @@ def generator_state(rng) -> list:
 
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     """torch's generators (CUDA's: the training device's only), the measurements' own generator, and
-    the training env's (its reset noise and its action space's sampler); the evaluation env is reseeded at every evaluation.
-    Python's `random` and NumPy's global generator are seeded but never drawn in a run (tested)."""
+    the training env's (its reset noise and its action space's sampler); the evaluation env is
+    reseeded at every evaluation. Python's `random` and NumPy's global generator are seeded but
+    never drawn in a run (tested)."""
     states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
@@ -1163,8 +1164,8 @@ class Checkpoints:
             raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
-                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device), "mid_episode": mid_episode,
-                         "run": counters, **extra}, self.path)
+                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
+                         "mid_episode": mid_episode, "run": counters, **extra}, self.path)
         if self.args.checkpoint_interval and counters["global_step"] >= self.next:
             self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
 

@@ -1324,8 +1324,9 @@ def generator_state(rng) -> list:
 
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     """torch's generators (CUDA's: the training device's only), the measurements' own generator, and
-    the training env's (the task's reset noise and the action space's sampler); the evaluation env is reseeded at every evaluation.
-    Python's `random` and NumPy's global generator are seeded but never drawn in a run (tested)."""
+    the training env's (the task's reset noise and the action space's sampler); the evaluation env
+    is reseeded at every evaluation. Python's `random` and NumPy's global generator are seeded but
+    never drawn in a run (tested)."""
     states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
@@ -1377,8 +1378,8 @@ class Checkpoints:
             raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
-                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device), "mid_episode": mid_episode,
-                         "run": counters, **extra}, self.path)
+                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
+                         "mid_episode": mid_episode, "run": counters, **extra}, self.path)
         if self.args.checkpoint_interval and counters["global_step"] >= self.next:
             self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
 

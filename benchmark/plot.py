@@ -15,8 +15,9 @@ seed, variant, commit, machine) and either `scalars.csv` or TensorBoard event fi
 tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
 vary). A curve is the mean over seeds, each seed drawn as a thin line and the band their range
 (minimum to maximum: with 2-5 seeds a bootstrap "95% interval" of the mean is about that range and
-would promise a coverage it does not have); with `--aggregate iqm` several tasks are pooled into the interquartile mean with rliable's
-stratified bootstrap intervals (scores normalised per task by the best group mean at that step).
+would promise a coverage it does not have); with `--aggregate iqm` several tasks are pooled into the
+interquartile mean with rliable's stratified bootstrap intervals (scores normalised per task by the
+best group mean at that step).
 Figures are written as PNG and PDF, with the runs' commits, machines and seeds in the PNG's
 metadata and in `{out}.json`.
 """
@@ -307,7 +308,8 @@ def fmt(mean, low, high, n) -> str:
 def curves_table(plotted: dict, metric: str, table_steps: list) -> str:
     envs = list(dict.fromkeys(e for m, e, _ in plotted if m == metric))
     labels = list(dict.fromkeys(lbl for m, _, lbl in plotted if m == metric))
-    band = "95% stratified bootstrap CI of the IQM" if any(e[4] is None for e in plotted.values()) else "seeds' min, max"
+    iqm = any(e[4] is None for e in plotted.values())  # --aggregate iqm: rliable's interval, not seeds
+    band = "95% stratified bootstrap CI of the IQM" if iqm else "seeds' min, max"
     lines = [f"**{metric}**: mean over seeds [{band}] at each step", "",
              "| task | step | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
     for env in envs:

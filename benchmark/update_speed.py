@@ -600,7 +600,8 @@ def main():
     for size_name in (["Hopper"] if opts.quick else ["Hopper", "Humanoid"]):
         obs_dim, act_dim = SIZES[size_name]
         configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", (tuned, "sac", dict(obs_dim=obs_dim, act_dim=act_dim)),
-                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=2, policy_update_interval=1))))
+                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=2,
+                                                policy_update_interval=1))))
     hopper = dict(obs_dim=11, act_dim=3)
     plain_hopper = dict(hopper, num_critics=10, policy_update_interval=20)
     if DEVICE.type == "cpu":  # both sides under the same allocator setting: the code's share of the ratio

@@ -30,6 +30,7 @@ import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 import tyro  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 SCRIPT = "scaleac_pixel"  # checkpoints name the script that wrote them
 FRAME_SIZE = 84  # DrQ-v2 renders 84x84 RGB
@@ -703,26 +704,16 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
     shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
     critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
+    log = FrameRunLog(args, run_dir, resolved, checkpoint)
     checkpoints = Checkpoints(args, run_dir, global_step)
-    # the frame-axis tags logged at frames past the checkpoint's step: a resumed log purges every tag
-    # from that step on, so they are kept and logged again
-    by_frame = checkpoint.get("by_frame", []) if checkpoint else []
-    for tag, frame, value in by_frame:
-        log.scalars({tag: value}, frame)
-
-    def log_by_frame(tag: str, value: float, frames: int) -> None:
-        log.scalars({tag: value}, frames)
-        by_frame.append([tag, frames, float(value)])
 
     def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
-        by_frame[:] = [event for event in by_frame if event[1] > global_step]
         checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
             global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, episode=episode,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
-            needs_reset=True), schedule=schedule_state(schedule), by_frame=by_frame)
-        log.checkpoint(checkpoints.path, global_step)
+            needs_reset=True), schedule=schedule_state(schedule), by_frame=log.by_frame_after(global_step))
+        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}")
 
     with log, stop_signals() as stop:
         needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
@@ -743,7 +734,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             if needs_reset:
                 episode += 1
                 log.episode(episodic_return, episodic_length, global_step)
-                log_by_frame("charts/episodic_return_by_frame", episodic_return, frames_done)
+                log.scalar_by_frame("charts/episodic_return_by_frame", episodic_return, frames_done)
                 if schedule.on_episode_end(episode, agent, global_step):  # Adaptive RR switched its ratio now
                     log.scalars({"charts/adaptive_rr_switch_step": global_step,
                                  "charts/adaptive_rr_switch_frame": frames_done}, global_step)
@@ -775,7 +766,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
                                            global_step, frames)
-                log_by_frame("eval/episodic_return_by_frame", last_eval, frames_done)
+                log.scalar_by_frame("eval/episodic_return_by_frame", last_eval, frames_done)
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
@@ -889,6 +880,11 @@ def make_env(args: Args, seed: int, camera_id: int) -> PixelDMCEnv:
     return env
 
 
+def configure_rendering(capture_video: bool) -> None:
+    """Frames are always rendered here: EGL unless MUJOCO_GL is set (before dm_control's import)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 class FrameStack:
     """The last `k` frames as one [3k, 84, 84] observation; at an episode's start the first frame
     fills the stack (DrQ-v2's frame stacking)."""
@@ -946,9 +942,8 @@ def dmc_task(env_id: str) -> Optional[tuple]:
 
 
 def parse_args(argv: list) -> Args:
-    """The flags, read by tyro (its message names a flag it cannot read and what it takes). With
-    --resume the checkpoint's flags are the defaults: a flag typed now overrides one, and
-    `check_resume_flags` then refuses it unless it may change."""
+    """tyro reads the flags (its message names one it cannot read). With --resume the checkpoint's
+    flags are the defaults, so a flag typed now overrides one (and check_resume_flags judges it)."""
     args = tyro.cli(Args, args=argv)
     if args.resume:
         stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
@@ -972,17 +967,16 @@ FLAG_RULES = [  # what each numeric flag must be
 
 
 def check_flag_rules(args, rules: list) -> None:
-    """Each rule: what its flags must be, the test, the flags; a flag whose type allows None passes as
-    None (a default resolved later). The choice flags are checked too (tyro checks them on the CLI only)."""
+    """Each rule: what its flags must be, the test, the flags. None passes where the type allows it
+    (a default resolved later); the choice flags too (tyro checks them on the command line only)."""
     hints = get_type_hints(type(args))
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
                for name, kind in hints.items() if get_origin(kind) is Literal]
     for allowed, ok, names in choices + rules:
         for name in names:
             value, optional = getattr(args, name), type(None) in get_args(hints[name])
-            if not (value is None and optional) and not ok(value):
-                raise ValueError(f"--{name.replace('_', '-')} must be {allowed}{' or None' if optional else ''} "
-                                 f"(got {value!r})")
+            require((value is None and optional) or ok(value), f"--{name.replace('_', '-')}",
+                    allowed + (" or None" if optional else ""), value)
 
 
 def require(ok: bool, flag: str, allowed: str, value) -> None:
@@ -991,76 +985,60 @@ def require(ok: bool, flag: str, allowed: str, value) -> None:
 
 
 def validate_args(args: Args) -> dict:
-    """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
-    resolved for the cross-flag checks: the run's only resolution of them."""
-    if dmc_task(args.env_id) is None:
-        raise ValueError(f"--env-id {args.env_id!r} is not a DeepMind Control task: pixels need a DMC task as "
-                         "domain-task, such as hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk")
+    """A ValueError naming the flag for any bad input; returns the task defaults it resolved."""
     check_flag_rules(args, FLAG_RULES)
+    name = args.run_name
+    require(name is None or (name not in ("", ".", "..") and "/" not in name and os.sep not in name), "--run-name",
+            "a directory name without '/'", name)
+    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
+            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
+            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
+    require(dmc_task(args.env_id) is not None, "--env-id", "a DeepMind Control task as domain-task, such as "
+            "hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk (pixels need DMC)", args.env_id)
     require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
     networks = set(args.shrink_perturb_networks.split("+"))
     require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
             "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
-    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
-                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
-            args.run_name)
-    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
-            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-    # what the flags mean together, with the task defaults resolved
-    resolved, learning_starts = task_defaults(args), args.learning_starts
-    require(learning_starts < args.total_timesteps, "--learning-starts",
-            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", learning_starts)
+    resolved = task_defaults(args)  # what the flags mean together, with the task defaults resolved
+    require(args.learning_starts < args.total_timesteps, "--learning-starts",
+            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", args.learning_starts)
     capacity = min(resolved["buffer_size"], args.total_timesteps)
     require(resolved["batch_size"] <= capacity, "--batch-size",
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved["batch_size"])
-    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
-            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
     return resolved
-
-
-def configure_rendering(capture_video: bool) -> None:
-    """Frames are always rendered here: EGL unless MUJOCO_GL is set (done at import, before dm_control loads)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 # ---------------------------------------------------------------------------------------------
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
 def start_run(args: Args, run_dir: Optional[str]):
-    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (with
-    --resume, against the checkpoint's), the run directory made and writable, generators seeded."""
-    checkpoint = None
-    if args.resume:
-        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
+    """(args, run_dir, checkpoint or None, device, resolved defaults), with the flags checked (on
+    --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
+    checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
+    if checkpoint:
         check_resume_flags(args, checkpoint["args"])
         run_dir = os.path.dirname(checkpoint["path"])
-    configure_rendering(args.capture_video)  # for the flags the run uses, before the checks import dm_control
+    configure_rendering(args.capture_video)  # before the checks import dm_control
     resolved = validate_args(args)
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
-        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        for k in range(2, 1000):
-            if not os.path.exists(run_dir):
-                break
-            run_dir = f"{base}_{k}"
-    run_dir = run_dir or os.path.join("runs", args.run_name)
-    if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+    if not run_dir:  # --run-name, or CleanRL's name (a second run started in the same second gets a suffix)
+        name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = base = os.path.join("runs", name)
+        suffix = 1
+        while not args.run_name and os.path.exists(run_dir):
+            suffix += 1
+            run_dir = f"{base}_{suffix}"
+    if not checkpoint and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    # an unwritable run directory fails now, not after hours of training; a directory made only for
-    # this test is removed again (the logger makes it for good), so a failed start leaves nothing behind
-    made = [path for path in (os.path.dirname(run_dir), run_dir) if path and not os.path.exists(path)]
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, ".write_test"), "w") as f:
-            f.write("ok")
-        os.remove(os.path.join(run_dir, ".write_test"))
-    except OSError as error:
-        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
-    for path in reversed(made):
-        os.rmdir(path)
+    existing = os.path.abspath(run_dir)  # an unwritable directory fails now, not at the first checkpoint
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK)):
+        raise CheckpointError(f"run directory {run_dir!r} is not writable ({existing} is not a writable directory)")
+    if args.num_threads:
+        torch.set_num_threads(args.num_threads)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
@@ -1076,19 +1054,18 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     if torch_deterministic:  # deterministic cuBLAS needs a fixed workspace (else it warns on every call)
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
-    # without this, deterministic mode fills every new tensor, torch.empty too: the replay buffer's
-    # untouched pages and the CUDA graphs' outputs, all of which are written before they are read
+    # else deterministic mode fills every new tensor, torch.empty too (replay storage, graph outputs)
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 class stop_signals:
-    """SIGTERM / SIGINT (pre-emption, Ctrl-C) while the block runs: the signal is noted in the list
-    the block gets, so the loop can finish its step, checkpoint and stop."""
+    """While the block runs, SIGTERM / SIGINT (pre-emption, Ctrl-C) are noted in the list it gets,
+    so the loop can finish its step, checkpoint and stop."""
 
     def __enter__(self) -> list:
-        self.received = []
-        self.previous = {sig: signal.signal(sig, lambda signum, frame: self.received.append(signum))
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
+        self.received, self.previous = [], {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self.previous[sig] = signal.signal(sig, lambda signum, frame: self.received.append(signum))
         return self.received
 
     def __exit__(self, *exc) -> None:
@@ -1103,42 +1080,32 @@ PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
-def hyperparameter_table(values: dict) -> str:
-    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
-
-
 class RunLog:
-    """TensorBoard (and W&B with --track) scalars, and what the console shows: a progress bar on a
-    terminal; without one (Slurm, nohup, a pipe, --no-progress-bar) CleanRL-style lines: the run
-    directory, finished episodes (at most one line every PRINT_INTERVAL_S), evaluations, checkpoints
-    and a last line with the final evaluation and the wall time."""
+    """TensorBoard scalars (and W&B with --track); on a terminal a progress bar, else (Slurm, nohup,
+    --no-progress-bar) CleanRL-style lines: episodes (one per PRINT_INTERVAL_S), evaluations, checkpoints."""
 
     def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.run_name, self.track = os.path.basename(run_dir), args.track
         if args.track:
             import wandb
 
             wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(args), **resolved}, name=os.path.basename(run_dir), save_code=True,
-                       id=os.path.basename(run_dir), resume="allow")
-        from torch.utils.tensorboard import SummaryWriter
-        from tqdm import tqdm
-
-        # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
-        self.writer = SummaryWriter(run_dir, purge_step=resumed_at + 1 if resumed_at is not None else None)
-        if resumed_at is None:  # the logged hyperparameters include the suite defaults actually used
-            self.writer.add_text("hyperparameters",
-                                 hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
-        # the bar of the warm-up; the first learning step replaces it (start_clock)
+                       config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
+                       save_code=True)
+        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(run_dir, purge_step=None if resumed_at is None else resumed_at + 1)
+        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
+            table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
         self.bar = dict(total=args.total_timesteps, unit="step", dynamic_ncols=True, file=sys.stdout,
-                        disable=None if args.progress_bar else True)
+                        disable=None if args.progress_bar else True)  # None: a bar on a terminal only
         self.progress = tqdm(initial=resumed_at or 0, leave=False, **self.bar)
-        self.lines = bool(self.progress.disable)  # no bar: print lines instead
-        self.run_name, self.track = os.path.basename(run_dir), args.track
-        self.postfix = {}
-        self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
+        self.lines, self.sps_origin = bool(self.progress.disable), None
         self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""),
-                 with_bar=True)
+        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
 
     def __enter__(self):
         return self
@@ -1148,15 +1115,10 @@ class RunLog:
         self.writer.close()
 
     def say(self, line: str, with_bar: bool = False) -> None:
-        """A console line: always without a bar; above the bar only when `with_bar`."""
         if self.lines:
             print(line, flush=True)
         elif with_bar:
             self.progress.write(line, file=sys.stdout)
-
-    def show(self, **postfix) -> None:
-        self.postfix.update(postfix)
-        self.progress.set_postfix(self.postfix, refresh=False)
 
     def scalars(self, values: dict, step: int, suffix: str = "") -> None:
         for key, value in values.items():
@@ -1164,59 +1126,43 @@ class RunLog:
 
     def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
         self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
-        self.show(episodic_return=f"{episodic_return:.1f}")
         if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
             self.last_episode_line = time.time()
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """At every learning step; the first in this process starts the SPS clock and a new bar whose
-        estimate is its mean rate since then: the warm-up's fast steps would promise too early an end."""
+        """The first learning step in this process starts the SPS clock and a new bar with tqdm's mean
+        rate (smoothing 0): the warm-up's fast random steps would promise too early an end."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
-            if not self.progress.disable:
-                from tqdm import tqdm
-
-                self.progress.close()
-                self.progress = tqdm(initial=step - 1, smoothing=0, postfix=self.postfix, **self.bar)
+            self.progress.close()
+            self.progress = tqdm(initial=step - 1, smoothing=0, **self.bar)
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)
         return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
 
     def losses(self, stats: dict, step: int, **counts) -> None:
-        """The last update's losses as losses/*, SPS and the given counts as charts/*."""
-        self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
-        sps = self.sps(step)
-        self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
-        self.show(SPS=f"{sps:g}")
+        """The last update's losses as losses/*; SPS and the given counts as charts/*."""
+        self.scalars({**{f"losses/{k}": v for k, v in stats.items()}, "charts/SPS": self.sps(step),
+                      **{f"charts/{k}": v for k, v in counts.items()}}, step)
 
     def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
-        self.show(eval=f"{mean:.1f}")
         self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
                  f"SPS={self.sps(step):g}")
-        if frames:
-            self.video(frames, step)
+        if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
+            from moviepy import ImageSequenceClip
+
+            path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
+            if self.track:
+                import wandb
+
+                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
         return mean
-
-    def video(self, frames: list, step: int) -> None:
-        """--capture-video: the first episode of an evaluation as videos/{run_name}/eval_{step}.mp4,
-        uploaded to W&B with --track."""
-        from moviepy import ImageSequenceClip
-
-        path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
-        if self.track:
-            import wandb
-
-            wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
-
-    def checkpoint(self, path: str, step: int) -> None:
-        self.show(checkpoint=step)
-        self.say(f"global_step={step}, checkpoint written: {path}")
 
     def finish(self, step: int, last_eval: float) -> None:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
@@ -1227,14 +1173,34 @@ class RunLog:
         self.progress.update(1)
 
 
+class FrameRunLog(RunLog):
+    """RunLog with the frame-axis tags (`*_by_frame`, logged at frame counts, past the run's step): a
+    resume purges every step after the checkpoint's, so they are kept in it and logged again."""
+
+    def __init__(self, args: Args, run_dir: str, resolved: dict, checkpoint: Optional[dict]):
+        super().__init__(args, run_dir, resolved, resumed_at=checkpoint["run"]["global_step"] if checkpoint else None)
+        self.by_frame = checkpoint.get("by_frame", []) if checkpoint else []
+        for tag, frames, value in self.by_frame:
+            self.scalars({tag: value}, frames)
+
+    def scalar_by_frame(self, tag: str, value: float, frames: int) -> None:
+        self.scalars({tag: value}, frames)
+        self.by_frame.append([tag, frames, float(value)])
+
+    def by_frame_after(self, step: int) -> list:
+        """What a checkpoint at env step `step` keeps: the frame-axis values logged past it."""
+        self.by_frame[:] = [event for event in self.by_frame if event[1] > step]
+        return self.by_frame
+
+
 # ---------------------------------------------------------------------------------------------
-# Checkpoints: everything a run needs to continue, written atomically, read without running code
+# Checkpoints (written atomically, read without running code) and the non-finite guard
 # ---------------------------------------------------------------------------------------------
 CHECKPOINT_NAME = "checkpoint.pt"
-# flags that may change when a run is resumed; every other flag must match the checkpoint
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name"}
+                   "run_name"}  # may change on resume; every other flag must match the checkpoint
+RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 
 class CheckpointError(RuntimeError):
@@ -1242,7 +1208,7 @@ class CheckpointError(RuntimeError):
 
 
 class NonFiniteError(RuntimeError):
-    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
+    """A non-finite loss or parameter: the run stops, the last good checkpoint stays."""
 
 
 def agent_state(agent: VisualScaleAC) -> dict:
@@ -1252,12 +1218,9 @@ def agent_state(agent: VisualScaleAC) -> dict:
             "initial_params": agent.initial_params, "fau_sum": agent.fau_sum.clone(), "fau_count": agent.fau_count}
 
 
-RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
-
-
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from a checkpoint, with this run's implementation flags: a run resumed
-    with --cudagraphs needs capturable Adam (step counts on the device) even from an eager checkpoint."""
+    """Moments and step counts from the checkpoint, implementation flags from this run: a run resumed
+    with --cudagraphs needs capturable Adam (step counts on the device), even from an eager checkpoint."""
     flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
     optimizer.load_state_dict(state)
     for group, own in zip(optimizer.param_groups, flags):
@@ -1286,9 +1249,9 @@ BUFFER_FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends",
 
 
 def buffer_state(rb: FrameReplayBuffer) -> dict:
-    """The filled part only."""
+    """The filled part only, copied straight to the host."""
     return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}  # straight to the host
+            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
 
 
 def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
@@ -1317,40 +1280,38 @@ def load_schedule_state(schedule: UpdateSchedule, state: dict) -> None:
 
 
 def generator_state(rng) -> list:
-    """A NumPy RandomState's state as tensors and plain numbers (weights_only loads it)."""
+    """A NumPy RandomState's state as a tensor and plain numbers (what weights_only loads)."""
     name, keys, pos, has_gauss, gauss = rng.get_state()
     return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
 
 
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
-    """torch's generators (CUDA's: the training device's only), the measurements' own generator, and
-    the training env's (the task's reset noise and the action space's sampler); the evaluation env
-    is reseeded at every evaluation. Python's `random` and NumPy's global generator are seeded but
-    never drawn in a run (tested)."""
+    """torch's generators (CUDA's of the training device only), the measurements' own, the training
+    env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
+    and NumPy's global generator are never drawn in a run (tested)."""
     states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
     if device.type == "cuda":
         states["cuda"] = torch.cuda.get_rng_state(device)
-    if isinstance(env.unwrapped, PixelDMCEnv):
+    if hasattr(env.unwrapped, "_env"):  # a DMC task: its own RandomState
         states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
     return states
 
 
 def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
     torch.set_rng_state(states["torch"])
-    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
-        if states["measure"].numel() != measure_rng.get_state().numel():
-            raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
-                                  "CUDA by a version before the CPU generator); resume it on the device it ran on")
-        measure_rng.set_state(states["measure"])
-    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA: the seeded CUDA generator
+    if states["measure"].numel() != measure_rng.get_state().numel():
+        raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
+                              "CUDA by a version before the CPU generator); resume it on the device it ran on")
+    measure_rng.set_state(states["measure"])
+    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded CUDA generator
         torch.cuda.set_rng_state(states["cuda"], device)
     env.unwrapped.np_random.bit_generator.state = states["env"]
     env.action_space.np_random.bit_generator.state = states["action_space"]
     if "dmc_task" in states:
-        s = states["dmc_task"]
-        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+        name, keys, pos, has_gauss, gauss = states["dmc_task"]
+        env.unwrapped._env.task.random.set_state((name, keys.numpy(), pos, has_gauss, gauss))
 
 
 def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
@@ -1362,31 +1323,31 @@ def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) 
 
 
 class Checkpoints:
-    """Where and when the run's checkpoints go: every `--checkpoint-interval` env steps, at the first
-    episode end past each multiple (no env state pending), and at a stop or the end."""
+    """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
+    state pending), and at a stop or the end."""
 
     def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.args, self.path = args, os.path.join(run_dir, CHECKPOINT_NAME)
-        self.next = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval if args.checkpoint_interval else 0
+        self.args, self.path, self.interval = args, os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
+        self.next = (global_step // self.interval + 1) * self.interval if self.interval else 0
 
     def due(self, global_step: int, episode_done: bool) -> bool:
-        return bool(self.args.checkpoint_interval) and episode_done and global_step >= self.next
+        return bool(self.interval) and episode_done and global_step >= self.next
 
     def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
-        params = non_finite_parameters(agent.param_groups())
-        if params:  # a checkpoint is never written over the last good one with broken parameters
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
+        bad = non_finite_parameters(agent.param_groups())
+        if bad:  # never written over the last good checkpoint
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
                          "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
                          "mid_episode": mid_episode, "run": counters, **extra}, self.path)
-        if self.args.checkpoint_interval and counters["global_step"] >= self.next:
-            self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
+        if self.interval and counters["global_step"] >= self.next:
+            self.next = (counters["global_step"] // self.interval + 1) * self.interval
 
 
 def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
-    full disk during the write leaves the previous checkpoint whole."""
+    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a full
+    disk during the write leaves the previous checkpoint whole."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -1394,11 +1355,6 @@ def save_checkpoint(state: dict, path: str) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
     except OSError as error:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -1407,27 +1363,26 @@ def save_checkpoint(state: dict, path: str) -> None:
 
 
 def load_checkpoint(path: str, script: str, device) -> dict:
-    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
-    crafted file cannot run code. `path` is the file or the run directory holding it."""
-    if os.path.isdir(path):
-        path = os.path.join(path, CHECKPOINT_NAME)
+    """torch.load(weights_only=True): tensors and plain data only, so a crafted file cannot run code.
+    `path` is the file or the run directory holding it."""
+    path = os.path.join(path, CHECKPOINT_NAME) if os.path.isdir(path) else path
     if not os.path.isfile(path):
-        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
+        raise CheckpointError(f"--resume {path!r}: no checkpoint there (a file, or a run directory holding "
+                              f"{CHECKPOINT_NAME})")
     try:
         state = torch.load(path, map_location=device, weights_only=True, mmap=True)  # read as it is used
     except Exception as error:  # an unpickler refusal, a truncated file, ...
-        first_line = (str(error).strip().splitlines() or [""])[0]
-        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
-    if not isinstance(state, dict) or state.get("script") != script:
-        found = state.get("script") if isinstance(state, dict) else type(state).__name__
+        why = (str(error).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {why})") from None
+    found = state.get("script") if isinstance(state, dict) else type(state).__name__
+    if found != script:
         raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
-    state["path"] = path
-    return state
+    return {**state, "path": path}
 
 
 def check_resume_flags(args: Args, stored: dict) -> None:
-    """A flag that differs from the checkpoint's is refused, naming each difference, unless it may
-    change on resume (a flag newer than the checkpoint takes this run's value)."""
+    """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
+    (a flag newer than the checkpoint takes this run's value)."""
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
@@ -1435,30 +1390,21 @@ def check_resume_flags(args: Args, stored: dict) -> None:
                               f"{'; '.join(differ)}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Non-finite guard: one look per env step at the last update's losses and at the parameters
-# ---------------------------------------------------------------------------------------------
 def non_finite_parameters(modules: dict) -> list:
     return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
 
 
 def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step that leaves a non-finite loss (of its last update) or
-    parameter (one host read per env step); a non-finite value in an earlier update of the step
-    shows in the parameters."""
-    groups = agent.param_groups()
-    finite = torch.stack([torch.isfinite(v).all() for v in stats.values()] +
-                         [torch.isfinite(p).all() for params in groups.values() for p in params])
-    if bool(finite.all()):
+    """Stops the run at the first env step whose last update's losses are not finite: a parameter
+    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves)."""
+    if not stats or bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
         return
     bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
-    params = non_finite_parameters(groups)
-    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
-    raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
-                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
-
-
-# ---------------------------------------------------------------------------------------------
+    params = non_finite_parameters(agent.param_groups())
+    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
+        "no checkpoint was written"
+    raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {global_step} (after {num_updates} gradient "
+                         f"updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1479,16 +1425,14 @@ def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, wi
 
 
 class CudaGraphed:
-    """Runs `fn` eagerly for its first `warmup` calls (on a side stream, as CUDA graph capture
-    requires), then records it once as a CUDA graph and replays that graph from then on: one
-    launch per update, no Python and no host synchronisation inside it. Every call is a real
-    update; the capture itself runs nothing. Inputs are the fixed tensors the closure reads
-    (replay storage, parameters, optimizer state), which later code only changes in place; when
-    `key()` changes (the pixel replay storage grew), the graph is dropped and `fn` warms up again
-    before a new capture (a compiled `fn` recompiles for the new shapes then, outside any capture)."""
+    """`fn` eagerly for its first `warmup` calls (on a side stream, as capture requires), then recorded
+    once as a CUDA graph and replayed: one launch per update, no host sync inside. Every call is an
+    update. The graph reads fixed tensors (replay storage, parameters, optimizer state) that later
+    code changes in place only; when `key()` changes (the pixel replay grew) it warms up and records again."""
 
     def __init__(self, fn, warmup: int = 3, key=lambda: 0):
-        self.fn, self.warmup, self.key, self.calls, self.graph, self.out, self.graph_key = fn, warmup, key, 0, None, None, None
+        self.fn, self.warmup, self.key = fn, warmup, key
+        self.calls, self.graph, self.out, self.graph_key = 0, None, None, None
 
     def __call__(self) -> dict:
         if self.graph is not None and self.graph_key != self.key():
@@ -1524,30 +1468,26 @@ GLIBC_DEFAULT_MMAP_MAX = 65536
 
 def keep_freed_cpu_memory() -> None:
     """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
-    thresholds, so every update page-faults its activations in afresh (docs/benchmarks.md counts
-    the faults per update). Fixed thresholds keep freed blocks under 32 MB for reuse; bigger
-    ones are handled by `updates_on_the_heap`. Linux/glibc only."""
-    libc = glibc()
-    if libc is not None:
-        libc.mallopt(M_MMAP_THRESHOLD, 32 * 2**20)  # the largest value glibc accepts
-        libc.mallopt(M_TRIM_THRESHOLD, 2**30)
+    thresholds, so every update would page-fault its activations in afresh (docs/benchmarks.md);
+    fixed thresholds keep blocks under 32 MB for reuse (bigger ones: updates_on_the_heap). Linux/glibc only."""
+    if glibc() is not None:
+        glibc().mallopt(M_MMAP_THRESHOLD, 32 * 2**20)  # the largest value glibc accepts
+        glibc().mallopt(M_TRIM_THRESHOLD, 2**30)
 
 
 @contextlib.contextmanager
 def updates_on_the_heap(device):
-    """CPU speed: the encoder's activations at batch 256 (40-65 MB) are above the largest mmap
-    threshold glibc takes, so they would still be mapped and faulted in afresh by every update.
-    While the updates run, mmap is off: they come from the heap and stay there for the next update.
-    Only then: replay storage and checkpoint copies stay mapped and go back to the OS when freed."""
+    """CPU speed: the encoder's activations at batch 256 (40-65 MB) exceed glibc's largest mmap
+    threshold, so each update would map and fault them in afresh; while the updates run mmap is
+    off and they stay on the heap (replay storage and checkpoint copies are mapped as before)."""
     libc = glibc() if device.type == "cpu" else None
-    if libc is None:
-        yield
-        return
-    libc.mallopt(M_MMAP_MAX, 0)
+    if libc is not None:
+        libc.mallopt(M_MMAP_MAX, 0)
     try:
         yield
     finally:
-        libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
+        if libc is not None:
+            libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+from tqdm import tqdm
 
 SCRIPT = "scaleac_state"  # checkpoints name the script that wrote them
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log sigma
@@ -45,7 +46,7 @@ class Args:
     total_timesteps: int = 1_000_000
     """total environment steps"""
     replay_ratio: int = 64
-    """N_RR: critic updates per environment step (Line 5)"""
+    """N_RR: critic updates per env step (Line 5; an integer; fractional ratios: scaleac_pixel.py)"""
     policy_update_interval: Optional[int] = None
     """T_theta: actor update on every T_theta-th critic update and the last of each env step (Line 14); None = 20 on MuJoCo, 1 on DMC"""
     num_critics: int = 10
@@ -564,7 +565,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
             needs_reset=True))
-        log.checkpoint(checkpoints.path, global_step)
+        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}")
 
     with log, stop_signals() as stop, closing(env), closing(eval_env):
         needs_reset = True
@@ -655,52 +656,43 @@ def evaluate(actor: Actor, env, num_episodes: int, seed: int, frames: Optional[l
 # Environments
 # ---------------------------------------------------------------------------------------------
 class DMCEnv(gym.Env):
-    """A DeepMind Control Suite task as a Gymnasium env.
-
-    Observations: the task's observation dict flattened to float32 in the order of its
-    `observation_spec()` (the order the task defines), each entry raveled. Actions in [-1, 1],
-    rescaled linearly to the task's bounds. A time-limit end (discount 1) is a truncation; an
-    end with discount 0 is a termination.
-    """
+    """A DeepMind Control task as a Gymnasium env: the observation dict flattened in its spec's order,
+    actions in [-1, 1] rescaled to the task's bounds; a time-limit end (discount 1) is a truncation,
+    an end with discount 0 a termination."""
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
-    def __init__(self, domain: str, task: str, seed: int, render_mode=None, render_size=480, time_limit=None):
+    def __init__(self, domain: str, task: str, seed: int, render_mode=None, render_size=480):
         from dm_control import suite
 
-        task_kwargs = {"random": seed} if time_limit is None else {"random": seed, "time_limit": time_limit}
-        self._env = suite.load(domain, task, task_kwargs=task_kwargs)
-        self.render_mode = render_mode
-        self._render_size = render_size
+        self._env = suite.load(domain, task, task_kwargs={"random": seed})
+        self.render_mode, self._render_size = render_mode, render_size
         self._camera_id = 2 if domain == "quadruped" else 0
         spec = self._env.observation_spec()
-        self._obs_keys = list(spec.keys())
+        self._obs_keys = list(spec)
         obs_dim = sum(int(np.prod(s.shape)) for s in spec.values())
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
         act = self._env.action_spec()
         self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
         self.action_space = gym.spaces.Box(-1.0, 1.0, act.shape, np.float32)
 
-    def _flatten(self, observation) -> np.ndarray:
-        return np.concatenate([np.asarray(observation[k], dtype=np.float32).ravel() for k in self._obs_keys])
-
     def time_step_to_gym(self, time_step):
         """(obs, reward, terminated, truncated) of a dm_env TimeStep."""
         terminated = bool(time_step.last() and time_step.discount == 0.0)
         truncated = bool(time_step.last() and not terminated)
-        return self._flatten(time_step.observation), float(time_step.reward or 0.0), terminated, truncated
+        obs = np.concatenate([np.asarray(time_step.observation[k], dtype=np.float32).ravel() for k in self._obs_keys])
+        return obs, float(time_step.reward or 0.0), terminated, truncated
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         if seed is not None:
             self._env.task.random.seed(seed)
-        return self._flatten(self._env.reset().observation), {}
+        return self.time_step_to_gym(self._env.reset())[0], {}
 
     def step(self, action):
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
-        obs, reward, terminated, truncated = self.time_step_to_gym(self._env.step(action))
-        return obs, reward, terminated, truncated, {}
+        return *self.time_step_to_gym(self._env.step(action)), {}
 
     def render(self):
         size = self._render_size
@@ -708,8 +700,7 @@ class DMCEnv(gym.Env):
 
 
 def configure_rendering(capture_video: bool) -> None:
-    """Headless MuJoCo rendering: EGL when frames are needed, no GL context otherwise.
-    Must run before dm_control is first imported; a MUJOCO_GL set by the user wins."""
+    """EGL when frames are needed, no GL context otherwise; before dm_control's import; the user's MUJOCO_GL wins."""
     os.environ.setdefault("MUJOCO_GL", "egl" if capture_video else "disable")
 
 
@@ -717,14 +708,13 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
     """One environment (no vector env: a single env has no autoreset step to keep out of the buffer)."""
     render_mode = "rgb_array" if capture_video else None
     task = dmc_task(env_id)
-    if task is not None:
-        env = DMCEnv(*task, seed=seed, render_mode=render_mode)
-        if max_episode_steps is not None:
-            env = gym.wrappers.TimeLimit(env, max_episode_steps)
-    else:
+    if task is None:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_episode_steps)
-    if not isinstance(env.action_space, gym.spaces.Box):
-        raise ValueError(f"--env-id {env_id!r} has a {type(env.action_space).__name__} action space; SAC needs a continuous Box")
+    else:
+        env = DMCEnv(*task, seed=seed, render_mode=render_mode)
+        env = gym.wrappers.TimeLimit(env, max_episode_steps) if max_episode_steps else env
+    require(isinstance(env.action_space, gym.spaces.Box), "--env-id", "a task with a continuous (Box) action space",
+            env_id)
     env.action_space.seed(seed)
     return env
 
@@ -732,12 +722,6 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
 # ---------------------------------------------------------------------------------------------
 # Input checks: one line naming the flag, before any environment or network is built
 # ---------------------------------------------------------------------------------------------
-ENV_ID_HELP = (
-    "a Gymnasium MuJoCo id such as Hopper-v5, Walker2d-v5, Ant-v5, Humanoid-v5, "
-    "or a DeepMind Control task as domain-task such as walker-walk, dog-run, humanoid-walk, ball_in_cup-catch"
-)
-
-
 DMC_PREFIX, DMC_SUFFIX = "dm_control/", "-v0"  # Shimmy's and CleanRL's spelling: dm_control/hopper-hop-v0
 
 
@@ -759,25 +743,13 @@ def dmc_task(env_id: str) -> Optional[tuple]:
 
 
 def check_env_id(env_id: str) -> None:
-    if env_id in gym.registry or dmc_task(env_id) is not None:
-        return
-    raise ValueError(f"--env-id {env_id!r} is not a known environment: use {ENV_ID_HELP}")
-
-
-def fractional_replay_ratio(argv: list) -> Optional[str]:
-    """The value given to --replay-ratio when it is not an integer, else None."""
-    for i, arg in enumerate(argv):
-        value = arg.split("=", 1)[1] if arg.startswith("--replay-ratio=") else (
-            argv[i + 1] if arg == "--replay-ratio" and i + 1 < len(argv) else None)
-        if value is not None and not value.lstrip("+-").isdigit():
-            return value
-    return None
+    require(env_id in gym.registry or dmc_task(env_id) is not None, "--env-id", "a Gymnasium MuJoCo id such as "
+            "Hopper-v5 or Humanoid-v5, or a DeepMind Control task as domain-task such as walker-walk", env_id)
 
 
 def parse_args(argv: list) -> Args:
-    """The flags, read by tyro (its message names a flag it cannot read and what it takes). With
-    --resume the checkpoint's flags are the defaults: a flag typed now overrides one, and
-    `check_resume_flags` then refuses it unless it may change."""
+    """tyro reads the flags (its message names one it cannot read). With --resume the checkpoint's
+    flags are the defaults, so a flag typed now overrides one (and check_resume_flags judges it)."""
     args = tyro.cli(Args, args=argv)
     if args.resume:
         stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
@@ -800,17 +772,16 @@ FLAG_RULES = [  # what each numeric flag must be
 
 
 def check_flag_rules(args, rules: list) -> None:
-    """Each rule: what its flags must be, the test, the flags; a flag whose type allows None passes as
-    None (a default resolved later). The choice flags are checked too (tyro checks them on the CLI only)."""
+    """Each rule: what its flags must be, the test, the flags. None passes where the type allows it
+    (a default resolved later); the choice flags too (tyro checks them on the command line only)."""
     hints = get_type_hints(type(args))
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
                for name, kind in hints.items() if get_origin(kind) is Literal]
     for allowed, ok, names in choices + rules:
         for name in names:
             value, optional = getattr(args, name), type(None) in get_args(hints[name])
-            if not (value is None and optional) and not ok(value):
-                raise ValueError(f"--{name.replace('_', '-')} must be {allowed}{' or None' if optional else ''} "
-                                 f"(got {value!r})")
+            require((value is None and optional) or ok(value), f"--{name.replace('_', '-')}",
+                    allowed + (" or None" if optional else ""), value)
 
 
 def require(ok: bool, flag: str, allowed: str, value) -> None:
@@ -819,28 +790,26 @@ def require(ok: bool, flag: str, allowed: str, value) -> None:
 
 
 def validate_args(args: Args) -> dict:
-    """Raise ValueError with a one-line message naming the offending flag. Returns the defaults it
-    resolved for the cross-flag checks: the run's only resolution of them."""
+    """A ValueError naming the flag for any bad input; returns the suite defaults it resolved."""
     check_flag_rules(args, FLAG_RULES)
+    name = args.run_name
+    require(name is None or (name not in ("", ".", "..") and "/" not in name and os.sep not in name), "--run-name",
+            "a directory name without '/'", name)
+    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
+            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
+    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
+            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
     require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
     require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
-    require(args.run_name is None or (args.run_name not in ("", ".", "..") and "/" not in args.run_name
-                                      and os.sep not in args.run_name), "--run-name", "a directory name without '/'",
-            args.run_name)
-    require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
-            "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
     check_env_id(args.env_id)
-    # what the flags mean together, with the suite defaults resolved
-    resolved = suite_defaults(args)
-    learning_starts = resolved["learning_starts"]
-    require(learning_starts < args.total_timesteps, "--learning-starts",
-            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", learning_starts)
+    resolved = suite_defaults(args)  # what the flags mean together, with the suite defaults resolved
+    require(resolved["learning_starts"] < args.total_timesteps, "--learning-starts",
+            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made",
+            resolved["learning_starts"])
     capacity = min(args.buffer_size, args.total_timesteps)
     require(args.batch_size <= capacity, "--batch-size",
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", args.batch_size)
-    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
-            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
     return resolved
 
 
@@ -848,39 +817,31 @@ def validate_args(args: Args) -> dict:
 # Starting a run: checks, resume, run directory, seeds
 # ---------------------------------------------------------------------------------------------
 def start_run(args: Args, run_dir: Optional[str]):
-    """(args, run_dir, checkpoint or None, device, resolved defaults): the flags checked (with
-    --resume, against the checkpoint's), the run directory made and writable, generators seeded."""
-    checkpoint = None
-    if args.resume:
-        checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu")
+    """(args, run_dir, checkpoint or None, device, resolved defaults), with the flags checked (on
+    --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
+    checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
+    if checkpoint:
         check_resume_flags(args, checkpoint["args"])
         run_dir = os.path.dirname(checkpoint["path"])
-    configure_rendering(args.capture_video)  # for the flags the run uses, before the checks import dm_control
+    configure_rendering(args.capture_video)  # before the checks import dm_control
     resolved = validate_args(args)
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    if not run_dir and not args.run_name:  # CleanRL's name; a second run started in the same second gets a suffix
-        run_dir = base = os.path.join("runs", f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
-        for k in range(2, 1000):
-            if not os.path.exists(run_dir):
-                break
-            run_dir = f"{base}_{k}"
-    run_dir = run_dir or os.path.join("runs", args.run_name)
-    if checkpoint is None and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+    if not run_dir:  # --run-name, or CleanRL's name (a second run started in the same second gets a suffix)
+        name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+        run_dir = base = os.path.join("runs", name)
+        suffix = 1
+        while not args.run_name and os.path.exists(run_dir):
+            suffix += 1
+            run_dir = f"{base}_{suffix}"
+    if not checkpoint and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    # an unwritable run directory fails now, not after hours of training; a directory made only for
-    # this test is removed again (the logger makes it for good), so a failed start leaves nothing behind
-    made = [path for path in (os.path.dirname(run_dir), run_dir) if path and not os.path.exists(path)]
-    try:
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, ".write_test"), "w") as f:
-            f.write("ok")
-        os.remove(os.path.join(run_dir, ".write_test"))
-    except OSError as error:
-        raise CheckpointError(f"run directory {run_dir!r} is not writable ({error.strerror or error})") from None
-    for path in reversed(made):
-        os.rmdir(path)
+    existing = os.path.abspath(run_dir)  # an unwritable directory fails now, not at the first checkpoint
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not (os.path.isdir(existing) and os.access(existing, os.W_OK)):
+        raise CheckpointError(f"run directory {run_dir!r} is not writable ({existing} is not a writable directory)")
+    if args.num_threads:
+        torch.set_num_threads(args.num_threads)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if device.type == "cpu":
@@ -896,19 +857,18 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     if torch_deterministic:  # deterministic cuBLAS needs a fixed workspace (else it warns on every call)
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
-    # without this, deterministic mode fills every new tensor, torch.empty too: the replay buffer's
-    # untouched pages and the CUDA graphs' outputs, all of which are written before they are read
+    # else deterministic mode fills every new tensor, torch.empty too (replay storage, graph outputs)
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 
 class stop_signals:
-    """SIGTERM / SIGINT (pre-emption, Ctrl-C) while the block runs: the signal is noted in the list
-    the block gets, so the loop can finish its step, checkpoint and stop."""
+    """While the block runs, SIGTERM / SIGINT (pre-emption, Ctrl-C) are noted in the list it gets,
+    so the loop can finish its step, checkpoint and stop."""
 
     def __enter__(self) -> list:
-        self.received = []
-        self.previous = {sig: signal.signal(sig, lambda signum, frame: self.received.append(signum))
-                         for sig in (signal.SIGTERM, signal.SIGINT)}
+        self.received, self.previous = [], {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            self.previous[sig] = signal.signal(sig, lambda signum, frame: self.received.append(signum))
         return self.received
 
     def __exit__(self, *exc) -> None:
@@ -917,48 +877,38 @@ class stop_signals:
 
 
 # ---------------------------------------------------------------------------------------------
-# Logging: TensorBoard (W&B with --track), the progress bar, SPS
+# Logging: TensorBoard (W&B with --track), the progress bar or console lines, SPS
 # ---------------------------------------------------------------------------------------------
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
-def hyperparameter_table(values: dict) -> str:
-    return "|param|value|\n|-|-|\n" + "\n".join(f"|{key}|{value}|" for key, value in values.items())
-
-
 class RunLog:
-    """TensorBoard (and W&B with --track) scalars, and what the console shows: a progress bar on a
-    terminal; without one (Slurm, nohup, a pipe, --no-progress-bar) CleanRL-style lines: the run
-    directory, finished episodes (at most one line every PRINT_INTERVAL_S), evaluations, checkpoints
-    and a last line with the final evaluation and the wall time."""
+    """TensorBoard scalars (and W&B with --track); on a terminal a progress bar, else (Slurm, nohup,
+    --no-progress-bar) CleanRL-style lines: episodes (one per PRINT_INTERVAL_S), evaluations, checkpoints."""
 
     def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.run_name, self.track = os.path.basename(run_dir), args.track
         if args.track:
             import wandb
 
             wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(args), **resolved}, name=os.path.basename(run_dir), save_code=True,
-                       id=os.path.basename(run_dir), resume="allow")
-        from torch.utils.tensorboard import SummaryWriter
-        from tqdm import tqdm
-
-        # resuming: TensorBoard drops whatever the killed run logged after the checkpoint's step
-        self.writer = SummaryWriter(run_dir, purge_step=resumed_at + 1 if resumed_at is not None else None)
-        if resumed_at is None:  # the logged hyperparameters include the suite defaults actually used
-            self.writer.add_text("hyperparameters",
-                                 hyperparameter_table({**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}))
-        # the bar of the warm-up; the first learning step replaces it (start_clock)
+                       config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
+                       save_code=True)
+        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(run_dir, purge_step=None if resumed_at is None else resumed_at + 1)
+        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
+            table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
         self.bar = dict(total=args.total_timesteps, unit="step", dynamic_ncols=True, file=sys.stdout,
-                        disable=None if args.progress_bar else True)
+                        disable=None if args.progress_bar else True)  # None: a bar on a terminal only
         self.progress = tqdm(initial=resumed_at or 0, leave=False, **self.bar)
-        self.lines = bool(self.progress.disable)  # no bar: print lines instead
-        self.run_name, self.track = os.path.basename(run_dir), args.track
-        self.postfix = {}
-        self.sps_origin = None  # (time, step) when updates started in this process: SPS leaves out the warm-up
+        self.lines, self.sps_origin = bool(self.progress.disable), None
         self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""),
-                 with_bar=True)
+        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
 
     def __enter__(self):
         return self
@@ -968,15 +918,10 @@ class RunLog:
         self.writer.close()
 
     def say(self, line: str, with_bar: bool = False) -> None:
-        """A console line: always without a bar; above the bar only when `with_bar`."""
         if self.lines:
             print(line, flush=True)
         elif with_bar:
             self.progress.write(line, file=sys.stdout)
-
-    def show(self, **postfix) -> None:
-        self.postfix.update(postfix)
-        self.progress.set_postfix(self.postfix, refresh=False)
 
     def scalars(self, values: dict, step: int, suffix: str = "") -> None:
         for key, value in values.items():
@@ -984,59 +929,43 @@ class RunLog:
 
     def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
         self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
-        self.show(episodic_return=f"{episodic_return:.1f}")
         if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
             self.last_episode_line = time.time()
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """At every learning step; the first in this process starts the SPS clock and a new bar whose
-        estimate is its mean rate since then: the warm-up's fast steps would promise too early an end."""
+        """The first learning step in this process starts the SPS clock and a new bar with tqdm's mean
+        rate (smoothing 0): the warm-up's fast random steps would promise too early an end."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
-            if not self.progress.disable:
-                from tqdm import tqdm
-
-                self.progress.close()
-                self.progress = tqdm(initial=step - 1, smoothing=0, postfix=self.postfix, **self.bar)
+            self.progress.close()
+            self.progress = tqdm(initial=step - 1, smoothing=0, **self.bar)
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)
         return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
 
     def losses(self, stats: dict, step: int, **counts) -> None:
-        """The last update's losses as losses/*, SPS and the given counts as charts/*."""
-        self.scalars({f"losses/{key}": value for key, value in stats.items()}, step)
-        sps = self.sps(step)
-        self.scalars({"charts/SPS": sps, **{f"charts/{k}": v for k, v in counts.items()}}, step)
-        self.show(SPS=f"{sps:g}")
+        """The last update's losses as losses/*; SPS and the given counts as charts/*."""
+        self.scalars({**{f"losses/{k}": v for k, v in stats.items()}, "charts/SPS": self.sps(step),
+                      **{f"charts/{k}": v for k, v in counts.items()}}, step)
 
     def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
-        self.show(eval=f"{mean:.1f}")
         self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
                  f"SPS={self.sps(step):g}")
-        if frames:
-            self.video(frames, step)
+        if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
+            from moviepy import ImageSequenceClip
+
+            path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
+            if self.track:
+                import wandb
+
+                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
         return mean
-
-    def video(self, frames: list, step: int) -> None:
-        """--capture-video: the first episode of an evaluation as videos/{run_name}/eval_{step}.mp4,
-        uploaded to W&B with --track."""
-        from moviepy import ImageSequenceClip
-
-        path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
-        if self.track:
-            import wandb
-
-            wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
-
-    def checkpoint(self, path: str, step: int) -> None:
-        self.show(checkpoint=step)
-        self.say(f"global_step={step}, checkpoint written: {path}")
 
     def finish(self, step: int, last_eval: float) -> None:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
@@ -1048,13 +977,13 @@ class RunLog:
 
 
 # ---------------------------------------------------------------------------------------------
-# Checkpoints: everything a run needs to continue, written atomically, read without running code
+# Checkpoints (written atomically, read without running code) and the non-finite guard
 # ---------------------------------------------------------------------------------------------
 CHECKPOINT_NAME = "checkpoint.pt"
-# flags that may change when a run is resumed; every other flag must match the checkpoint
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name"}
+                   "run_name"}  # may change on resume; every other flag must match the checkpoint
+RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 
 class CheckpointError(RuntimeError):
@@ -1062,22 +991,30 @@ class CheckpointError(RuntimeError):
 
 
 class NonFiniteError(RuntimeError):
-    """A non-finite loss, Q value or parameter: the run stops, the last good checkpoint stays."""
+    """A non-finite loss or parameter: the run stops, the last good checkpoint stays."""
 
 
 def agent_state(agent: ScaleAC) -> dict:
-    return {"actor": agent.actor.state_dict(), "qf": agent.qf.state_dict(), "qf_target": agent.qf_target.state_dict(),
-            "log_alpha": agent.log_alpha.detach().clone(), "q_optimizer": agent.q_optimizer.state_dict(),
-            "actor_optimizer": agent.actor_optimizer.state_dict(), "alpha_optimizer": agent.alpha_optimizer.state_dict(),
-            "initial_params": agent.initial_params}
+    names = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer", "alpha_optimizer")
+    return {**{name: getattr(agent, name).state_dict() for name in names},
+            "log_alpha": agent.log_alpha.detach().clone(), "initial_params": agent.initial_params}
 
 
-RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
+def load_agent_state(agent: ScaleAC, state: dict) -> None:
+    for name in ("actor", "qf", "qf_target"):
+        getattr(agent, name).load_state_dict(state[name])
+    for name in ("q_optimizer", "actor_optimizer", "alpha_optimizer"):
+        load_optimizer_state(getattr(agent, name), state[name])
+    with torch.no_grad():
+        agent.log_alpha.copy_(state["log_alpha"])
+        for name, tensors in state["initial_params"].items():
+            for mine, stored in zip(agent.initial_params[name], tensors):
+                mine.copy_(stored)
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from a checkpoint, with this run's implementation flags: a run resumed
-    with --cudagraphs needs capturable Adam (step counts on the device) even from an eager checkpoint."""
+    """Moments and step counts from the checkpoint, implementation flags from this run: a run resumed
+    with --cudagraphs needs capturable Adam (step counts on the device), even from an eager checkpoint."""
     flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
     optimizer.load_state_dict(state)
     for group, own in zip(optimizer.param_groups, flags):
@@ -1088,27 +1025,13 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
                 optimizer.state[param]["step"] = step.to(device=param.device, dtype=torch.float32)
 
 
-def load_agent_state(agent: ScaleAC, state: dict) -> None:
-    agent.actor.load_state_dict(state["actor"])
-    agent.qf.load_state_dict(state["qf"])
-    agent.qf_target.load_state_dict(state["qf_target"])
-    with torch.no_grad():
-        agent.log_alpha.copy_(state["log_alpha"])
-        for name, tensors in state["initial_params"].items():
-            for mine, stored in zip(agent.initial_params[name], tensors):
-                mine.copy_(stored)
-    load_optimizer_state(agent.q_optimizer, state["q_optimizer"])
-    load_optimizer_state(agent.actor_optimizer, state["actor_optimizer"])
-    load_optimizer_state(agent.alpha_optimizer, state["alpha_optimizer"])
-
-
 BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
 
 
 def buffer_state(rb: ReplayBuffer) -> dict:
-    """The filled part only."""
+    """The filled part only, copied straight to the host."""
     return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}  # straight to the host
+            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
 
 
 def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
@@ -1117,9 +1040,8 @@ def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
         order = torch.arange(size)
         if size == state["capacity"]:  # the ring had wrapped: its oldest transition sits at ptr
             order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])
-        order = order[-rb.capacity:]
-        data = {k: v[order] for k, v in data.items()}
-        size = len(order)
+        data = {k: v[order[-rb.capacity:]] for k, v in data.items()}
+        size = min(size, rb.capacity)
         ptr = size % rb.capacity
     for k in BUFFER_FIELDS:
         getattr(rb, k)[:size] = data[k]
@@ -1128,40 +1050,38 @@ def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
 
 
 def generator_state(rng) -> list:
-    """A NumPy RandomState's state as tensors and plain numbers (weights_only loads it)."""
+    """A NumPy RandomState's state as a tensor and plain numbers (what weights_only loads)."""
     name, keys, pos, has_gauss, gauss = rng.get_state()
     return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
 
 
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
-    """torch's generators (CUDA's: the training device's only), the measurements' own generator, and
-    the training env's (its reset noise and its action space's sampler); the evaluation env is
-    reseeded at every evaluation. Python's `random` and NumPy's global generator are seeded but
-    never drawn in a run (tested)."""
+    """torch's generators (CUDA's of the training device only), the measurements' own, the training
+    env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
+    and NumPy's global generator are never drawn in a run (tested)."""
     states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
               "env": env.unwrapped.np_random.bit_generator.state,
               "action_space": env.action_space.np_random.bit_generator.state}
     if device.type == "cuda":
         states["cuda"] = torch.cuda.get_rng_state(device)
-    if isinstance(env.unwrapped, DMCEnv):
+    if hasattr(env.unwrapped, "_env"):  # a DMC task: its own RandomState
         states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
     return states
 
 
 def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
     torch.set_rng_state(states["torch"])
-    if "measure" in states:  # checkpoints before the measurements had their own generator lack it
-        if states["measure"].numel() != measure_rng.get_state().numel():
-            raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
-                                  "CUDA by a version before the CPU generator); resume it on the device it ran on")
-        measure_rng.set_state(states["measure"])
-    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA: the seeded CUDA generator
+    if states["measure"].numel() != measure_rng.get_state().numel():
+        raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
+                              "CUDA by a version before the CPU generator); resume it on the device it ran on")
+    measure_rng.set_state(states["measure"])
+    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded CUDA generator
         torch.cuda.set_rng_state(states["cuda"], device)
     env.unwrapped.np_random.bit_generator.state = states["env"]
     env.action_space.np_random.bit_generator.state = states["action_space"]
     if "dmc_task" in states:
-        s = states["dmc_task"]
-        env.unwrapped._env.task.random.set_state((s[0], s[1].numpy(), s[2], s[3], s[4]))
+        name, keys, pos, has_gauss, gauss = states["dmc_task"]
+        env.unwrapped._env.task.random.set_state((name, keys.numpy(), pos, has_gauss, gauss))
 
 
 def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
@@ -1173,31 +1093,31 @@ def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) 
 
 
 class Checkpoints:
-    """Where and when the run's checkpoints go: every `--checkpoint-interval` env steps, at the first
-    episode end past each multiple (no env state pending), and at a stop or the end."""
+    """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
+    state pending), and at a stop or the end."""
 
     def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.args, self.path = args, os.path.join(run_dir, CHECKPOINT_NAME)
-        self.next = (global_step // args.checkpoint_interval + 1) * args.checkpoint_interval if args.checkpoint_interval else 0
+        self.args, self.path, self.interval = args, os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
+        self.next = (global_step // self.interval + 1) * self.interval if self.interval else 0
 
     def due(self, global_step: int, episode_done: bool) -> bool:
-        return bool(self.args.checkpoint_interval) and episode_done and global_step >= self.next
+        return bool(self.interval) and episode_done and global_step >= self.next
 
     def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
-        params = non_finite_parameters(agent.param_groups())
-        if params:  # a checkpoint is never written over the last good one with broken parameters
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(params)} at env step {counters['global_step']}; "
+        bad = non_finite_parameters(agent.param_groups())
+        if bad:  # never written over the last good checkpoint
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {counters['global_step']}; "
                                  f"the last good checkpoint {self.path} is kept")
         save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
                          "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
                          "mid_episode": mid_episode, "run": counters, **extra}, self.path)
-        if self.args.checkpoint_interval and counters["global_step"] >= self.next:
-            self.next = (counters["global_step"] // self.args.checkpoint_interval + 1) * self.args.checkpoint_interval
+        if self.interval and counters["global_step"] >= self.next:
+            self.next = (counters["global_step"] // self.interval + 1) * self.interval
 
 
 def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a
-    full disk during the write leaves the previous checkpoint whole."""
+    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a full
+    disk during the write leaves the previous checkpoint whole."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -1205,11 +1125,6 @@ def save_checkpoint(state: dict, path: str) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        dir_fd = os.open(os.path.dirname(os.path.abspath(path)), os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
     except OSError as error:
         if os.path.exists(tmp):
             os.remove(tmp)
@@ -1218,27 +1133,26 @@ def save_checkpoint(state: dict, path: str) -> None:
 
 
 def load_checkpoint(path: str, script: str, device) -> dict:
-    """Reads a checkpoint with torch.load(weights_only=True): tensors and plain data only, so a
-    crafted file cannot run code. `path` is the file or the run directory holding it."""
-    if os.path.isdir(path):
-        path = os.path.join(path, CHECKPOINT_NAME)
+    """torch.load(weights_only=True): tensors and plain data only, so a crafted file cannot run code.
+    `path` is the file or the run directory holding it."""
+    path = os.path.join(path, CHECKPOINT_NAME) if os.path.isdir(path) else path
     if not os.path.isfile(path):
-        raise CheckpointError(f"--resume {path!r}: no checkpoint there (expected a file or a run directory holding {CHECKPOINT_NAME})")
+        raise CheckpointError(f"--resume {path!r}: no checkpoint there (a file, or a run directory holding "
+                              f"{CHECKPOINT_NAME})")
     try:
         state = torch.load(path, map_location=device, weights_only=True, mmap=True)  # read as it is used
     except Exception as error:  # an unpickler refusal, a truncated file, ...
-        first_line = (str(error).strip().splitlines() or [""])[0]
-        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {first_line[:200]})") from None
-    if not isinstance(state, dict) or state.get("script") != script:
-        found = state.get("script") if isinstance(state, dict) else type(state).__name__
+        why = (str(error).strip().splitlines() or [""])[0][:200]
+        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {why})") from None
+    found = state.get("script") if isinstance(state, dict) else type(state).__name__
+    if found != script:
         raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
-    state["path"] = path
-    return state
+    return {**state, "path": path}
 
 
 def check_resume_flags(args: Args, stored: dict) -> None:
-    """A flag that differs from the checkpoint's is refused, naming each difference, unless it may
-    change on resume (a flag newer than the checkpoint takes this run's value)."""
+    """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
+    (a flag newer than the checkpoint takes this run's value)."""
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
@@ -1246,27 +1160,21 @@ def check_resume_flags(args: Args, stored: dict) -> None:
                               f"{'; '.join(differ)}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Non-finite guard: one look per env step at the last update's losses and at the parameters
-# ---------------------------------------------------------------------------------------------
 def non_finite_parameters(modules: dict) -> list:
     return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
 
 
 def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step that leaves a non-finite loss (of its last update) or
-    parameter (one host read per env step); a non-finite value in an earlier update of the step
-    shows in the parameters."""
-    groups = agent.param_groups()
-    finite = torch.stack([torch.isfinite(v).all() for v in stats.values()] +
-                         [torch.isfinite(p).all() for params in groups.values() for p in params])
-    if bool(finite.all()):
+    """Stops the run at the first env step whose last update's losses are not finite: a parameter
+    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves)."""
+    if not stats or bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
         return
     bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
-    params = non_finite_parameters(groups)
-    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else "no checkpoint was written"
-    raise NonFiniteError(f"non-finite {', '.join(bad) or 'parameters'} at env step {global_step} (after "
-                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
+    params = non_finite_parameters(agent.param_groups())
+    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
+        "no checkpoint was written"
+    raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {global_step} (after {num_updates} gradient "
+                         f"updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1287,16 +1195,14 @@ def make_update_step(agent: ScaleAC, rb: ReplayBuffer, args: Args, with_actor: b
 
 
 class CudaGraphed:
-    """Runs `fn` eagerly for its first `warmup` calls (on a side stream, as CUDA graph capture
-    requires), then records it once as a CUDA graph and replays that graph from then on: one
-    launch per update, no Python and no host synchronisation inside it. Every call is a real
-    update; the capture itself runs nothing. Inputs are the fixed tensors the closure reads
-    (replay storage, parameters, optimizer state), which later code only changes in place; when
-    `key()` changes (the pixel replay storage grew), the graph is dropped and `fn` warms up again
-    before a new capture (a compiled `fn` recompiles for the new shapes then, outside any capture)."""
+    """`fn` eagerly for its first `warmup` calls (on a side stream, as capture requires), then recorded
+    once as a CUDA graph and replayed: one launch per update, no host sync inside. Every call is an
+    update. The graph reads fixed tensors (replay storage, parameters, optimizer state) that later
+    code changes in place only; when `key()` changes (the pixel replay grew) it warms up and records again."""
 
     def __init__(self, fn, warmup: int = 3, key=lambda: 0):
-        self.fn, self.warmup, self.key, self.calls, self.graph, self.out, self.graph_key = fn, warmup, key, 0, None, None, None
+        self.fn, self.warmup, self.key = fn, warmup, key
+        self.calls, self.graph, self.out, self.graph_key = 0, None, None, None
 
     def __call__(self) -> dict:
         if self.graph is not None and self.graph_key != self.key():
@@ -1319,9 +1225,8 @@ class CudaGraphed:
 
 def keep_freed_cpu_memory() -> None:
     """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
-    thresholds, so every update page-faults its activations in afresh (docs/benchmarks.md counts
-    the faults per update). Fixed thresholds keep freed blocks under 32 MB for reuse; bigger
-    ones (the replay storage) are still mapped and unmapped as before. Linux/glibc only."""
+    thresholds, so every update would page-fault its activations in afresh (docs/benchmarks.md);
+    fixed thresholds keep blocks under 32 MB for reuse. Linux/glibc only."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:
@@ -1355,10 +1260,6 @@ def load_model(path: str, device="cpu"):
 
 
 if __name__ == "__main__":
-    fraction = fractional_replay_ratio(sys.argv[1:])  # before tyro, whose message for it is a box of text
-    if fraction is not None:
-        sys.exit(f"error: --replay-ratio must be an integer >= 1 here (got {fraction!r}); "
-                 "fractional ratios (0.5 = one update every 2 env steps) are for scaleac_pixel.py")
     try:
         train(parse_args(sys.argv[1:]))
     except (ValueError, CheckpointError, NonFiniteError) as error:

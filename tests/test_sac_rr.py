@@ -233,12 +233,12 @@ def test_dmc_time_limit_is_a_truncation():
         assert not torch.equal(rb.next_obs[end], rb.obs[end])
     assert torch.equal(rb.next_obs[18], rb.obs[19])
     # the real DMC time limit reports discount 1: a truncation in the wrapper too
-    env = sac_rr.DMCEnv("cartpole", "swingup", seed=0, time_limit=0.1)
+    env = sac_rr.DMCEnv("cartpole", "swingup", seed=0)
     env.reset(seed=0)
-    done = (False, False)
+    done, steps = (False, False), 0
     while not any(done):
-        done = env.step(np.zeros(1))[2:4]
-    assert done == (False, True)
+        done, steps = env.step(np.zeros(1))[2:4], steps + 1
+    assert done == (False, True) and steps == 1000
     assert agent.actor.action_scale.tolist() == [1.0]
 
 

@@ -69,8 +69,6 @@ def test_track_without_wandb_names_the_extra(script, monkeypatch):
 @pytest.mark.parametrize("script, argv, words", [
     ("sac_rr.py", ["--hidden-dim", "0"], ["--hidden-dim", ">= 1"]),
     ("scaleac_state.py", ["--total-timesteps", "3000"], ["--learning-starts", "5000", "3000"]),
-    ("scaleac_state.py", ["--replay-ratio", "0.5"], ["--replay-ratio", "scaleac_pixel.py"]),
-    ("sac_rr.py", ["--replay-ratio=0.25"], ["--replay-ratio", "scaleac_pixel.py"]),
     ("scaleac_pixel.py", ["--batch-size", "512", "--buffer-size", "100"], ["--batch-size", "100"]),
 ])
 def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, script_path, script, argv, words):
@@ -89,6 +87,8 @@ def test_bad_input_on_the_command_line_is_one_line_and_makes_nothing(tmp_path, s
     ("scaleac_state.py", ["--learning-starts", "x"], ["--learning-starts"]),
     ("scaleac_pixel.py", ["--hiden-dim", "3"], ["--hiden-dim", "--hidden-dim INT"]),
     ("scaleac_pixel.py", ["--seed"], ["--seed"]),
+    ("scaleac_state.py", ["--replay-ratio", "0.5"], ["--replay-ratio", "0.5", "INT", "scaleac_pixel.py"]),
+    ("sac_rr.py", ["--replay-ratio=0.25"], ["--replay-ratio", "0.25", "INT", "scaleac_pixel.py"]),
 ])
 def test_what_tyro_cannot_read_is_tyros_message_and_makes_nothing(tmp_path, script_path, script, argv, words):
     """A wrong type, an unknown flag, a bad choice, a missing value: tyro's own message (CleanRL's

@@ -49,13 +49,13 @@ class Args:
     replay_ratio: int = 1
     """critic updates per env step once learning has started (an integer; fractional ratios: scaleac_pixel.py)"""
     policy_update_interval: int = 1
-    """actor and temperature update on every this-many-th critic update and on the last of each env step (REDQ's policy_update_delay: 1 = SAC and SR-SAC, 20 = Figure 1 as Chen et al.)"""
+    """actor and temperature update every this many critic updates and at each env step's last (1: SAC, 20: Figure 1)"""
     buffer_size: int = 1_000_000
     """replay buffer capacity (transitions)"""
     batch_size: int = 256
     """minibatch size of each gradient update"""
     learning_starts: Optional[int] = None
-    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
+    """env steps of uniform random actions before the first update (None: 5000 on MuJoCo, 10000 on DMC)"""
     gamma: float = 0.99
     """discount factor"""
     rho: float = 0.995
@@ -73,16 +73,16 @@ class Args:
     init_temperature: float = 1.0
     """initial temperature beta (kept fixed with --no-autotune)"""
     target_entropy: Optional[float] = None
-    """entropy target of the temperature loss (None = suite default: REDQ's MBPO values on MuJoCo, -|A| where it has none; SR-SAC's -|A|/2 on DMC)"""
+    """entropy target of the temperature loss (None: REDQ's MBPO values on MuJoCo, -|A|/2 on DMC)"""
     actor_q: Literal["auto", "mean", "min"] = "auto"
     """critics' value in Eq. (2)'s actor loss: mean (REDQ's code), min (SR-SAC's); auto: mean on MuJoCo, min on DMC"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
-    """initialisation and log-sigma range of actor and critics: REDQ's (Xavier-uniform, log sigma clamped to [-20, 2]) or SR-SAC's (orthogonal of gain sqrt(2), log sigma squashed into [-10, 2]); auto = REDQ's on MuJoCo, SR-SAC's on DMC"""
+    """initialisation and log-sigma range of actor and critics (docs): REDQ's; SR-SAC's; auto: REDQ's on MuJoCo"""
     # SR-SAC
     reset_interval: int = 0
-    """SR-SAC: full reset of all networks, temperature and optimizers once this many gradient updates have passed since the last one (0 = off; SR-SAC uses 2560000)"""
+    """SR-SAC: reset every network, temperature and optimizer after this many updates (0 = off; SR-SAC: 2560000)"""
     reset_check_interval: int = 5000
-    """env steps between the points at which a due reset happens (SR-SAC's code: its evaluation interval, 5000); 0 = at the end of each env step in which the update count crossed a multiple of --reset-interval"""
+    """env steps between the points where a due reset happens (SR-SAC's: 5000); 0 = the step the count passes it"""
 
     # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
@@ -100,7 +100,7 @@ class Args:
     exp_name: str = "sac_rr"
     """the name of this experiment (part of the run name)"""
     run_name: Optional[str] = None
-    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
+    """the run directory's name under runs/ (None: {env_id}__{exp_name}__{seed}__{unix time}; not one in use)"""
     track: bool = False
     """log to Weights & Biases (needs the `track` extra)"""
     wandb_project_name: str = "scaleac-clean"
@@ -108,7 +108,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
     capture_video: bool = False
-    """record the first episode of each evaluation as `videos/{run_name}/eval_{step}.mp4` (uploaded to W&B with --track; headless: MUJOCO_GL=egl)"""
+    """record each evaluation's first episode as `videos/{run_name}/eval_{step}.mp4` (to W&B with --track)"""
     progress_bar: bool = True
     """show a progress bar (only when stdout is a terminal)"""
 
@@ -116,7 +116,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
-    """deterministic kernels (cuDNN, cuBLAS, torch's deterministic algorithms; ops without one warn): a CPU run repeats bit for bit, a GPU run as far as its kernels allow"""
+    """deterministic kernels (cuDNN, cuBLAS, torch's): a CPU run repeats bit for bit, a GPU run as far as it can"""
     cuda: bool = True
     """use CUDA when it is available"""
     num_threads: int = 0
@@ -124,7 +124,7 @@ class Args:
     max_episode_steps: Optional[int] = None
     """override the environment's time limit (None = its own: 1000 steps for MuJoCo and DMC)"""
     checkpoint_interval: int = 10_000
-    """env steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
+    """env steps between checkpoints, at the first episode end past each multiple (0: only at a stop and the end)"""
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
@@ -132,7 +132,7 @@ class Args:
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
-    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
+    """capture the whole update step as a CUDA graph: no host sync inside an update (needs CUDA)"""
 
     def __post_init__(self):
         self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
@@ -390,7 +390,7 @@ class SAC:
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, **adam)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr, **adam)
-        self.initial_state = {name: [p.detach().clone() for p in params] for name, params in self.param_groups().items()}
+        self.initial_state = {name: [p.detach().clone() for p in ps] for name, ps in self.param_groups().items()}
 
     def param_groups(self) -> dict:
         return {
@@ -408,7 +408,8 @@ class SAC:
         return self.log_alpha.detach().exp()
 
     def critic_target(self, data: dict, noise=None) -> torch.Tensor:
-        """Eq. (1) with N = M = 2: y = r + gamma (1 - terminated) (min_i Qbar_i(s', a~') - beta log pi(a~'|s')), a~' ~ pi(.|s')."""
+        """Eq. (1) with N = M = 2: y = r + gamma (1 - terminated) (min_i Qbar_i(s', a~') - beta log pi(a~'|s')),
+        a~' ~ pi(.|s')."""
         with torch.no_grad():
             next_action, next_log_prob = self.actor.sample(data["next_obs"], noise)
             next_q = self.qf_target(data["next_obs"], next_action).min(dim=0).values
@@ -574,7 +575,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
 
             # measurements see the agent as trained up to this step: before a reset that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+                data = rb.sample(args.dormant_batch_size, measure_rng)
+                log.scalars(agent.dormant(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent.actor, eval_env, args.eval_episodes,

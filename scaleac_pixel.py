@@ -3,8 +3,10 @@
 # target and losses of Eq. (13)-(15), Shrink & Perturb (Eq. (6)-(7)) on encoder, actor and critic, random
 # shift, dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_pixel.md (Algorithm 2 line by line).
 #   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
-#   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --no-shrink-perturb --actor-q min
-#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --no-shrink-perturb --actor-q min --adaptive-rr
+#   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --actor-q min
+#                       --no-shrink-perturb
+#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --actor-q min --no-shrink-perturb
+#                       --adaptive-rr
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import contextlib
@@ -68,7 +70,7 @@ class Args:
     num_min_critics: int = 2
     """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (13))"""
     actor_q: Literal["mean", "min"] = "mean"
-    """how the actor's objective combines the critic heads: their mean (Eq. (15), ScaleAC and REDQ) or their minimum (DrQ-v2's twin Q, for its baseline)"""
+    """the critic heads in the actor's objective: their mean (Eq. (15), ScaleAC) or their min (DrQ-v2's twin Q)"""
     augmentation: bool = True
     """random shift (+-4 pixels, bilinear) of obs and next obs in every minibatch (Line 7)"""
     shrink_perturb: bool = True
@@ -89,7 +91,7 @@ class Args:
     frame_stack: int = 3
     """consecutive RGB frames stacked as the observation (9 channels)"""
     buffer_size: Optional[int] = None
-    """replay capacity (transitions); storage grows as it fills, up to this (None = DrQ-v2's: 1e6, 1e5 on quadruped-run)"""
+    """replay capacity in transitions (None: DrQ-v2's 1e6, 1e5 on quadruped-run)"""
     batch_size: Optional[int] = None
     """minibatch size of each gradient update (None = DrQ-v2's: 256, 512 on walker-stand/walk/run)"""
     learning_starts: int = 2000
@@ -107,7 +109,7 @@ class Args:
     tau: float = 0.01
     """target critic update: target <- (1 - tau) * target + tau * online"""
     std_schedule_steps: Optional[int] = None
-    """agent steps over which the exploration std falls linearly from 1.0 to 0.1 (None = DrQ-v2's: 100k easy, 500k medium, 2M humanoid)"""
+    """agent steps over which the exploration std falls from 1.0 to 0.1 (None: DrQ-v2's per task difficulty)"""
     std_clip: float = 0.3
     """clip of the policy noise in the target and the actor loss"""
     # Adaptive RR (Ma et al. 2024), a baseline
@@ -138,7 +140,7 @@ class Args:
     exp_name: str = "scaleac_pixel"
     """the name of this experiment (part of the run name)"""
     run_name: Optional[str] = None
-    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
+    """the run directory's name under runs/ (None: {env_id}__{exp_name}__{seed}__{unix time}; not one in use)"""
     track: bool = False
     """log to Weights & Biases (needs the `track` extra)"""
     wandb_project_name: str = "scaleac-clean"
@@ -146,7 +148,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
     capture_video: bool = False
-    """record the first episode of each evaluation as `videos/{run_name}/eval_{step}.mp4` (uploaded to W&B with --track)"""
+    """record each evaluation's first episode as `videos/{run_name}/eval_{step}.mp4` (to W&B with --track)"""
     progress_bar: bool = True
     """show a progress bar (only when stdout is a terminal)"""
 
@@ -154,7 +156,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
-    """deterministic kernels (cuDNN, cuBLAS, torch's deterministic algorithms; ops without one warn): a CPU run repeats bit for bit, a GPU run as far as its kernels allow"""
+    """deterministic kernels (cuDNN, cuBLAS, torch's): a CPU run repeats bit for bit, a GPU run as far as it can"""
     cuda: bool = True
     """use CUDA when it is available"""
     num_threads: int = 0
@@ -162,7 +164,7 @@ class Args:
     max_episode_steps: Optional[int] = None
     """override the task's time limit, in agent steps (None = its own: 1000 frames)"""
     checkpoint_interval: int = 10_000
-    """agent steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
+    """agent steps between checkpoints, at the first episode end past each multiple (0: only at a stop and the end)"""
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
@@ -170,7 +172,7 @@ class Args:
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
-    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
+    """capture the whole update step as a CUDA graph: no host sync inside an update (needs CUDA)"""
 
     def __post_init__(self):
         self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
@@ -338,6 +340,7 @@ def random_shift(images: torch.Tensor, pad: int = 4, shifts: Optional[torch.Tens
 # Replay: each frame stored once; stacks and n-step returns rebuilt at sample time
 # ---------------------------------------------------------------------------------------------
 RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
+CPU_INITIAL_SLOTS = 16_384  # the frame buffer's first storage on CPU; it doubles as it fills
 
 
 def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
@@ -355,14 +358,19 @@ class FrameReplayBuffer:
     step terminated and whether it was the episode's last. An episode of T steps takes T + 1
     slots. A sample at slot s stacks frames t-k+1..t (repeating the episode's first frame, as at
     an episode start) and sums up to n rewards, stopping at the episode's end or at the newest
-    frame. Storage starts small and doubles as it fills, up to `capacity` slots."""
+    frame. On CPU storage starts small and doubles as it fills, up to `capacity` slots (untouched
+    pages cost nothing there); on CUDA all of it is allocated at once (growing would hold old and
+    new storage together and record the CUDA graphs again)."""
 
     def __init__(self, capacity: int, frame_shape, act_dim: int, frame_stack: int, n_step: int, gamma: float,
-                 device, initial_capacity: int = 16_384):
+                 device, initial_capacity: Optional[int] = None):
         self.max_capacity, self.frame_shape, self.act_dim = capacity, tuple(frame_shape), act_dim
         self.frame_stack, self.n_step, self.gamma, self.device = frame_stack, n_step, gamma, device
         self.ptr, self.size, self.version = 0, 0, 0  # version changes when storage is reallocated
+        self.last_position = 0  # the newest frame's position in its episode, kept on the host
         self.size_tensor = torch.zeros((), dtype=torch.int64, device=device)
+        if initial_capacity is None:
+            initial_capacity = capacity if torch.device(device).type == "cuda" else CPU_INITIAL_SLOTS
         self._allocate(min(capacity, initial_capacity))
 
     def _allocate(self, capacity: int) -> None:
@@ -394,7 +402,7 @@ class FrameReplayBuffer:
         self.ptr %= self.capacity
         s = self.ptr
         self.frames[s] = torch.as_tensor(frame)
-        self.positions[s] = position
+        self.positions[s], self.last_position = position, position
         self.valid[s] = False
         self.episode_ends[s] = False
         # older slots just after s stacked frames back into s: they are no longer whole
@@ -415,9 +423,8 @@ class FrameReplayBuffer:
         self.rewards[c] = float(reward)
         self.terminations[c] = bool(terminated)
         self.episode_ends[c] = bool(terminated or truncated)
-        position = int(self.positions[c]) + 1
         self.valid[c] = True
-        self._write_frame(next_frame, position)
+        self._write_frame(next_frame, self.last_position + 1)
 
     def stack(self, slots: torch.Tensor) -> torch.Tensor:
         """[B, 3k, H, W] uint8: frames t-k+1..t of each slot's episode, the first frame repeated."""
@@ -628,8 +635,8 @@ class VisualScaleAC:
         encoder_acts = self.encoder.hidden_activations(obs)
         h = encoder_acts[-1].flatten(1)
         out = {}
-        for name, activations in [("encoder", encoder_acts), ("critic", self.critic.hidden_activations(h, data["actions"])),
-                                  ("actor", self.actor.hidden_activations(h))]:
+        critic_acts, actor_acts = self.critic.hidden_activations(h, data["actions"]), self.actor.hidden_activations(h)
+        for name, activations in [("encoder", encoder_acts), ("critic", critic_acts), ("actor", actor_acts)]:
             # the trunks' LayerNorm-Tanh output is one [B, F] layer; the heads' are [N, B, H]
             total, per_layer = dormant_ratios(activations, tau)
             out[f"dormant/{name}"] = total
@@ -759,9 +766,10 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                                exploration_std=agent.std)
 
             # measurements see the agent as trained up to step t: before an S&P that falls on it
-            measurable = args.dormant_interval and rb.valid.any()
-            if measurable and global_step % args.dormant_interval == 0:
-                log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+            measurable = lambda: args.dormant_interval and bool(rb.valid.any())  # a host read: measurements only
+            if args.dormant_interval and global_step % args.dormant_interval == 0 and measurable():
+                data = rb.sample(args.dormant_batch_size, measure_rng)
+                log.scalars(agent.dormant(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
@@ -770,7 +778,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
+                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable() else None
                 if data is not None:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_shrink_perturb")
                 agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
@@ -789,9 +797,10 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
         log.finish(global_step, last_eval)
-    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates, "schedule": schedule,
-            "shrink_perturb_steps": shrink_perturb_steps, "adaptive_rr_switch": schedule.switched_at, "run_dir": run_dir,
-            "resolved": resolved, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
+    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
+            "schedule": schedule, "shrink_perturb_steps": shrink_perturb_steps, "run_dir": run_dir,
+            "adaptive_rr_switch": schedule.switched_at, "resolved": resolved, "last_eval": last_eval,
+            "checkpoint_path": checkpoints.path}
 
 
 def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, frames: Optional[list] = None) -> list:
@@ -1261,8 +1270,10 @@ def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
         order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])[-rb.max_capacity:]
         data = {k: v[order] for k, v in data.items()}
         size = ptr = len(order)
-    rb.size = 0
-    rb._allocate(max(min(size, rb.max_capacity), rb.capacity) if wrapped else state["capacity"])
+    rb.size = 0  # nothing to copy into new storage: the checkpoint's rows follow
+    capacity = max(min(size, rb.max_capacity), rb.capacity) if wrapped else max(state["capacity"], rb.capacity)
+    if capacity != rb.capacity:  # on CUDA the storage is whole from the start
+        rb._allocate(capacity)
     for k in BUFFER_FIELDS:
         getattr(rb, k)[:size] = data[k]
     rb.ptr, rb.size = ptr, size

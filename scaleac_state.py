@@ -3,7 +3,8 @@
 # REDQ's target and losses (Eq. (9)-(11)), Shrink & Perturb (Eq. (6)-(7)), random amplitude scaling (Eq. (8)),
 # dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_state.md (Algorithm 1 line by line).
 #   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64
-#   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --policy-update-interval 20 --no-shrink-perturb --no-amplitude-scaling
+#   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --no-shrink-perturb
+#                         --no-amplitude-scaling
 #   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
@@ -48,7 +49,7 @@ class Args:
     replay_ratio: int = 64
     """N_RR: critic updates per env step (Line 5; an integer; fractional ratios: scaleac_pixel.py)"""
     policy_update_interval: Optional[int] = None
-    """T_theta: actor update on every T_theta-th critic update and the last of each env step (Line 14); None = 20 on MuJoCo, 1 on DMC"""
+    """T_theta: actor update every T_theta critic updates and at each env step's last (Line 14; None: 20, 1 on DMC)"""
     num_critics: int = 10
     """N: critics in the ensemble"""
     num_min_critics: int = 2
@@ -68,7 +69,7 @@ class Args:
     shrink_perturb_networks: Literal["auto", "critic", "actor", "critic+actor"] = "auto"
     """networks that Shrink & Perturb touches (auto = Appendix C: critic on MuJoCo, critic+actor on DMC)"""
     shrink_perturb_targets: Literal["shrink", "keep"] = "shrink"
-    """target critics at an S&P event: the same interpolation towards phi_0 (alpha = 0 is then SR-SAC's reset), or untouched"""
+    """target critics at an S&P event: the same interpolation towards phi_0 (alpha = 0: SR-SAC's reset), or untouched"""
     shrink_perturb_optimizer: Literal["keep", "reset"] = "keep"
     """Adam moments of the networks S&P touches: kept (as BBF does) or zeroed"""
     # REDQ (Section 2.2, Appendix C; REDQ's official code)
@@ -77,7 +78,7 @@ class Args:
     batch_size: int = 256
     """minibatch size |B| of each gradient update"""
     learning_starts: Optional[int] = None
-    """the first `learning_starts` env steps take uniform random actions and make no update (None = suite default: 5000 on MuJoCo as REDQ, 10000 on DMC as SR-SAC)"""
+    """env steps of uniform random actions before the first update (None: 5000 on MuJoCo, 10000 on DMC)"""
     gamma: float = 0.99
     """discount factor"""
     rho: float = 0.995
@@ -97,7 +98,7 @@ class Args:
     target_entropy: Optional[float] = None
     """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
-    """initialisation and log-sigma range of actor and critics: REDQ's (Xavier-uniform, log sigma clamped to [-20, 2]) or SR-SAC's (orthogonal of gain sqrt(2), log sigma squashed into [-10, 2]); auto = REDQ's on MuJoCo, SR-SAC's on DMC"""
+    """initialisation and log-sigma range of actor and critics (docs): REDQ's; SR-SAC's; auto: REDQ's on MuJoCo"""
 
     # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
@@ -115,7 +116,7 @@ class Args:
     exp_name: str = "scaleac_state"
     """the name of this experiment (part of the run name)"""
     run_name: Optional[str] = None
-    """name of the run directory under runs/ (None = {env_id}__{exp_name}__{seed}__{unix time}); a name that already holds a checkpoint is refused: continue it with --resume"""
+    """the run directory's name under runs/ (None: {env_id}__{exp_name}__{seed}__{unix time}; not one in use)"""
     track: bool = False
     """log to Weights & Biases (needs the `track` extra)"""
     wandb_project_name: str = "scaleac-clean"
@@ -123,7 +124,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
     capture_video: bool = False
-    """record the first episode of each evaluation as `videos/{run_name}/eval_{step}.mp4` (uploaded to W&B with --track; headless: MUJOCO_GL=egl)"""
+    """record each evaluation's first episode as `videos/{run_name}/eval_{step}.mp4` (to W&B with --track)"""
     progress_bar: bool = True
     """show a progress bar (only when stdout is a terminal)"""
 
@@ -131,7 +132,7 @@ class Args:
     seed: int = 1
     """seed of the experiment (Python, NumPy, torch and the environments)"""
     torch_deterministic: bool = True
-    """deterministic kernels (cuDNN, cuBLAS, torch's deterministic algorithms; ops without one warn): a CPU run repeats bit for bit, a GPU run as far as its kernels allow"""
+    """deterministic kernels (cuDNN, cuBLAS, torch's): a CPU run repeats bit for bit, a GPU run as far as it can"""
     cuda: bool = True
     """use CUDA when it is available"""
     num_threads: int = 0
@@ -139,7 +140,7 @@ class Args:
     max_episode_steps: Optional[int] = None
     """override the environment's time limit (None = its own: 1000 steps for MuJoCo and DMC)"""
     checkpoint_interval: int = 10_000
-    """env steps between checkpoints, written at the first episode end past each multiple (0 = none periodic); one is always written on SIGTERM/SIGINT and at the end"""
+    """env steps between checkpoints, at the first episode end past each multiple (0: only at a stop and the end)"""
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
@@ -147,7 +148,7 @@ class Args:
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
-    """capture the whole update step as a CUDA graph: no host sync or host-to-device copy inside an update (needs CUDA)"""
+    """capture the whole update step as a CUDA graph: no host sync inside an update (needs CUDA)"""
 
     def __post_init__(self):
         self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
@@ -170,8 +171,8 @@ def suite_defaults(args: Args) -> dict:
         networks = "critic+actor" if is_dmc else "critic"
     interval = args.policy_update_interval or (1 if is_dmc else 20)
     network_style = args.network_style if args.network_style != "auto" else ("sr-sac" if is_dmc else "redq")
-    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "policy_update_interval": interval,
-            "shrink_perturb_networks": networks, "network_style": network_style}
+    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts,
+            "policy_update_interval": interval, "shrink_perturb_networks": networks, "network_style": network_style}
 
 
 def resolve_target_entropy(args: Args, act_dim: int) -> float:
@@ -599,7 +600,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
 
             # measurements see the agent as trained up to step t: before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                log.scalars(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+                data = rb.sample(args.dormant_batch_size, measure_rng)
+                log.scalars(agent.dormant(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent.actor, eval_env, args.eval_episodes,

@@ -54,18 +54,19 @@ PIXEL = ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--max-episo
          "--replay-ratio", "1", "--num-critics", "3", "--shrink-perturb-interval", "35", "--eval-interval", "60",
          "--eval-episodes", "1", "--dormant-interval", "30", "--log-interval", "10", "--num-threads", "1",
          "--seed", "7", "--no-progress-bar", "--total-timesteps", "140"]
-STATE_TOTAL = ["--total-timesteps", "800"]
+STATE_TOTAL = ["--total-timesteps", "500", "--learning-starts", "100", "--eval-interval", "400", "--dormant-interval",
+               "250"]  # after COMMON's: the last value of a flag wins
 # script, flags, the checkpoint counter that must show an event before the kill: the kill lands
 # where the state is rich (reset / S&P done, optimizer moments restarted, targets moved since)
 SIGKILL_CASES = {
-    "sac_rr-Hopper": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--reset-interval", "500", "--reset-check-interval", "100"],
+    "sac_rr-Hopper": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--reset-interval", "300", "--reset-check-interval", "100"],
                       "reset_steps"),
-    "sac_rr-cartpole": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup", "--reset-interval", "500",
+    "sac_rr-cartpole": ("sac_rr.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup", "--reset-interval", "300",
                                       "--reset-check-interval", "100"], "reset_steps"),
-    "scaleac_state-Hopper": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--shrink-perturb-interval", "300",
+    "scaleac_state-Hopper": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--shrink-perturb-interval", "150",
                                                   "--num-critics", "5"], "shrink_perturb_steps"),
     "scaleac_state-cartpole": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup",
-                                                    "--shrink-perturb-interval", "300", "--num-critics", "5"],
+                                                    "--shrink-perturb-interval", "150", "--num-critics", "5"],
                                "shrink_perturb_steps"),
     "scaleac_pixel-cartpole": ("scaleac_pixel.py", PIXEL, "shrink_perturb_steps"),
 }
@@ -139,16 +140,18 @@ def test_sigterm_writes_a_checkpoint_and_the_run_resumes(tmp_path, script_path):
     deadline = time.time() + 300
     while time.time() < deadline and not list((tmp_path / "runs").glob("*__term__*/events.out.tfevents.*")):
         time.sleep(0.05)
-    time.sleep(3.0)
+    time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=120) == 128 + signal.SIGTERM
     assert "resume with --resume" in proc.stderr.read()
     run_dir = run_dir_of(tmp_path, "term")
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert 0 < state["run"]["global_step"] < 3000
-    resumed = start(script, ["--resume", str(run_dir), "--total-timesteps", "3100", "--no-progress-bar"], tmp_path)
+    stopped_at = state["run"]["global_step"]
+    assert 0 < stopped_at < 3000
+    resumed = start(script, ["--resume", str(run_dir), "--total-timesteps", str(stopped_at + 50), "--no-progress-bar"],
+                    tmp_path)
     assert resumed.wait(timeout=600) == 0, resumed.stderr.read()
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == 3100
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == stopped_at + 50
 
 
 # ------------------------------------------------------------------------------------------

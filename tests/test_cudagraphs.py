@@ -1,7 +1,8 @@
 """--cudagraphs (CUDA only; skipped without a GPU, so never in CI): every replay of a captured
 update is a real update and computes what the eager update computes from the same state and
-random-number state; an update makes no host synchronisation; a short training run works.
-`benchmark/gpu_check.sh` runs this file on a GPU machine."""
+random-number state, also while the replay buffer is still filling (a graph that froze the
+buffer's size at capture would sample other rows than eager); an update makes no host
+synchronisation; a short training run trains. `benchmark/gpu_session.sh` runs this file on a GPU."""
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ CUDA = torch.device("cuda")
 
 def state_tensors(agent) -> list:
     """Everything an update writes: parameters, buffers, optimizer state, loose tensors (log alpha,
-    non-finite flags, the exploration std)."""
+    the exploration std)."""
     tensors = []
     for value in vars(agent).values():
         if isinstance(value, torch.nn.Module):
@@ -30,12 +31,15 @@ def state_tensors(agent) -> list:
     return tensors
 
 
-def check_replays_match_eager(agent, step, replays=3):
+def check_replays_match_eager(agent, step, replays=3, add_rows=None):
+    """`add_rows()` (when given) adds transitions before each replay: the buffer grows under the graph."""
     for _ in range(5):  # 3 eager warm-ups, the capture with its replay, one more replay
         step()
     assert step.graph is not None
     tensors = state_tensors(agent)
     for _ in range(replays):
+        if add_rows is not None:
+            add_rows()
         before = [t.detach().clone() for t in tensors]
         rng = torch.cuda.get_rng_state()
         graph_stats = {k: v.detach().clone() for k, v in step().items()}
@@ -66,18 +70,18 @@ def scaleac_step(with_actor):
     torch.manual_seed(0)
     args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, cudagraphs=True)
     agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, CUDA, -2.0)
-    rb = sa.ReplayBuffer(300, 5, 2, CUDA)
-    fill_state_buffer(rb, 300, 5, 2)
-    return agent, sa.make_update_step(agent, rb, args, with_actor=with_actor)
+    rb = sa.ReplayBuffer(600, 5, 2, CUDA)
+    fill_state_buffer(rb, 100, 5, 2)
+    return agent, sa.make_update_step(agent, rb, args, with_actor=with_actor), rb
 
 
 def sac_step():
     torch.manual_seed(0)
     args = sac_rr.Args(hidden_dim=32, batch_size=32, cudagraphs=True)
     agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, CUDA)
-    rb = sac_rr.ReplayBuffer(300, 5, 2, CUDA)
-    fill_state_buffer(rb, 300, 5, 2)
-    return agent, sac_rr.make_update_step(agent, rb, args)
+    rb = sac_rr.ReplayBuffer(600, 5, 2, CUDA)
+    fill_state_buffer(rb, 100, 5, 2)
+    return agent, sac_rr.make_update_step(agent, rb, args), rb
 
 
 def pixel_step(initial_capacity=16_384):
@@ -93,12 +97,28 @@ def pixel_step(initial_capacity=16_384):
 
 
 BUILDS = {"scaleac_state critic": lambda: scaleac_step(False), "scaleac_state critic+actor": lambda: scaleac_step(True),
-          "sac_rr": sac_step, "scaleac_pixel": lambda: pixel_step()[:2]}
+          "sac_rr": sac_step, "scaleac_pixel": pixel_step}
+
+
+def adder(rb):
+    """50 more transitions (state) or 20 more agent steps (pixels) into `rb` at each call."""
+    calls = []
+
+    def add_rows():
+        calls.append(1)
+        if isinstance(rb, px.FrameReplayBuffer):
+            fill_pixel_buffer(rb, act_dim=2, steps=20, seed=len(calls))
+        else:
+            fill_state_buffer(rb, 50, 5, 2, seed=len(calls))
+    return add_rows
 
 
 @pytest.mark.parametrize("name", list(BUILDS))
-def test_graph_replays_match_eager_updates(name):
-    check_replays_match_eager(*BUILDS[name]())
+def test_graph_replays_match_eager_updates_while_the_buffer_fills(name):
+    agent, step, rb = BUILDS[name]()
+    size = rb.size
+    check_replays_match_eager(agent, step, add_rows=adder(rb))
+    assert rb.size > size
 
 
 @pytest.mark.parametrize("name", list(BUILDS))
@@ -111,8 +131,19 @@ def test_short_cudagraphs_runs(tmp_path):
                   eval_interval=300, dormant_interval=300, progress_bar=False, log_interval=100, cudagraphs=True)
     out = sac_rr.train(sac_rr.Args(replay_ratio=2, **common), run_dir=str(tmp_path / "sac"))
     assert out["num_updates"] == 2 * 300
+    assert_trained(out["agent"], out["agent"].initial_state)
     out = sa.train(sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
     assert out["critic_updates"] == 4 * 300
+    assert_trained(out["agent"], out["agent"].initial_params)
+
+
+def assert_trained(agent, initial: dict):
+    """Every network the graphs update moved from its initial parameters and is finite: a graph
+    that replays nothing, or the wrong tensors, leaves them where they started."""
+    for name, params in agent.param_groups().items():
+        assert all(torch.isfinite(p).all() for p in params), name
+        if name in initial:
+            assert any(not torch.equal(p, p0) for p, p0 in zip(params, initial[name])), f"{name} never moved"
 
 
 def test_pixel_graph_is_recorded_again_after_the_storage_grows():

@@ -222,7 +222,7 @@ def suite_defaults_with_entropy(module, args, act_dim: int) -> dict:
     return {**module.suite_defaults(args), "target_entropy": module.resolve_target_entropy(args, act_dim)}
 
 
-def test_suite_defaults_learning_starts_and_target_entropy():
+def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
     for module in (sac_rr, sa):
         mujoco = suite_defaults_with_entropy(module, module.Args(env_id="Hopper-v5"), act_dim=3)
         assert (mujoco["learning_starts"], mujoco["target_entropy"]) == (5000, -1.0)  # REDQ's code
@@ -233,10 +233,12 @@ def test_suite_defaults_learning_starts_and_target_entropy():
         given = suite_defaults_with_entropy(
             module, module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), act_dim=21)
         assert (given["learning_starts"], given["target_entropy"]) == (7, -3.0)
-    # the run uses them: a DMC run of 10001 steps makes 10000 random steps, then its first update
-    out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=10_001, learning_starts=None,
-                                  replay_ratio=1))
-    assert out["num_updates"] == 1 and out["resolved"]["learning_starts"] == 10_000
+    # the run uses what suite_defaults resolves (a stand-in resolves 37 for the 10000 above, checked there)
+    resolve = sac_rr.suite_defaults
+    monkeypatch.setattr(sac_rr, "suite_defaults", lambda args: {**resolve(args), "learning_starts": 37})
+    out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=40, learning_starts=None,
+                                  batch_size=16, replay_ratio=1))
+    assert out["num_updates"] == 3 and out["resolved"]["learning_starts"] == 37
     assert out["agent"].target_entropy == -0.5
 
 

@@ -91,29 +91,28 @@ def test_local_sweep_runs_exports_and_skips_what_finished(tmp_path):
 @pytest.mark.slow
 def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
     point = sweep.Point("sac", "Hopper-v5", 1, 5, flags=shlex.split(
-        "--total-timesteps 6000 --learning-starts 400 --hidden-dim 16 --batch-size 16 --eval-interval 0 "
-        "--dormant-interval 0 --max-episode-steps 50"))
+        "--total-timesteps 3000 --learning-starts 400 --hidden-dim 16 --batch-size 16 --eval-interval 0 "
+        "--dormant-interval 0 --max-episode-steps 50 --checkpoint-interval 500"))
     job = sweep.RunJob(point, str(tmp_path), threads=1)
     errors = []
     thread = threading.Thread(target=lambda: errors.append(_capture(job)))
     thread.start()
     run_dir = tmp_path / "runs" / point.name
     deadline = time.time() + 120
-    while time.time() < deadline and not list(run_dir.glob("events*")):
-        time.sleep(0.05)
-    time.sleep(3.0)  # into the learning steps
+    while time.time() < deadline and not (run_dir / "checkpoint.pt").exists():  # the first, past learning_starts
+        time.sleep(0.01)
     requeued = job.checkpoint()  # what submitit calls on SIGUSR2 (pre-emption, time limit)
     thread.join(timeout=120)
     assert errors and "exited with" in str(errors[0])  # the script stopped on SIGTERM ...
     step = torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"]
-    assert 0 < step < 6000  # ... and checkpointed mid-run
+    assert 500 <= step < 3000  # ... and checkpointed mid-run
     assert not json.loads((run_dir / "run.json").read_text())["finished"]
     assert "--resume" in sweep.command(point, str(tmp_path), 1)
     print(requeued.function())  # the requeued job resumes the run to its end
     info = json.loads((run_dir / "run.json").read_text())
     assert info["finished"] and "--resume" in info["command"] and "--resume" not in info["first_command"]
     final = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert final["run"]["global_step"] == 6000
+    assert final["run"]["global_step"] == 3000
     assert sweep.RunJob(point, str(tmp_path), 1)().endswith("skipped")
     # the same point never stopped: the same end (steps, updates, what was logged when). The
     # parameters differ: a SIGTERM lands mid-episode, and the resumed run starts a new episode there
@@ -121,7 +120,7 @@ def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
     sweep.RunJob(point, str(tmp_path / "unstopped"), 1)()
     other_dir = tmp_path / "unstopped" / "runs" / point.name
     unstopped = torch.load(other_dir / "checkpoint.pt", weights_only=True)
-    assert final["run"]["num_updates"] == unstopped["run"]["num_updates"] == 5600
+    assert final["run"]["num_updates"] == unstopped["run"]["num_updates"] == 2600
     mine, theirs = plot.read_scalars(str(run_dir)), plot.read_scalars(str(other_dir))
     assert mine.keys() == theirs.keys()
     for tag in ["losses/qf_loss", "charts/gradient_updates"]:

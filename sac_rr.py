@@ -424,9 +424,7 @@ class SAC:
         self.q_optimizer.zero_grad(set_to_none=True)
         qf_losses.sum().backward()
         self.q_optimizer.step()
-        qf_losses = qf_losses.detach()  # logged as CleanRL does: the mean over critics, and each one
-        return {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
-                "qf1_values": q_values[0].detach().mean(), "qf2_values": q_values[1].detach().mean()}
+        return {"qf_losses": qf_losses.detach(), "q_values": q_values.detach()}  # summarised by `logged`
 
     @torch.no_grad()
     def update_target(self) -> None:
@@ -446,7 +444,7 @@ class SAC:
         actor_loss.backward()
         self.actor_optimizer.step()
         self.qf.requires_grad_(True)
-        stats = {"actor_loss": actor_loss.detach(), "entropy": -log_prob.detach().mean()}
+        stats = {"actor_loss": actor_loss.detach(), "log_prob": log_prob.detach()}
         if self.args.autotune:
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
             self.alpha_optimizer.zero_grad(set_to_none=True)
@@ -462,6 +460,16 @@ class SAC:
         if with_actor:
             stats.update(self.update_actor(data))
         return stats
+
+    def logged(self, stats: dict) -> dict:
+        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        them): the critics' MSEs (their mean is qf_loss, as CleanRL logs it), Q values, entropy."""
+        qf_losses, q_values = stats["qf_losses"], stats["q_values"]
+        out = {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
+               "qf1_values": q_values[0].mean(), "qf2_values": q_values[1].mean(), "alpha": self.alpha}
+        if "log_prob" in stats:
+            out.update(actor_loss=stats["actor_loss"], entropy=-stats["log_prob"].mean())
+        return {**out, **({"alpha_loss": stats["alpha_loss"]} if "alpha_loss" in stats else {})}
 
     @torch.no_grad()
     def reset(self) -> None:
@@ -570,7 +578,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 updates_since_reset += args.replay_ratio
                 check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
                 if global_step % args.log_interval == 0:
-                    log.losses({**stats, "alpha": agent.alpha}, global_step, gradient_updates=num_updates,
+                    log.losses(agent.logged(stats), global_step, gradient_updates=num_updates,
                                actor_updates=actor_updates)
 
             # measurements see the agent as trained up to this step: before a reset that falls on it

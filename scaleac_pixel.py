@@ -573,9 +573,7 @@ class VisualScaleAC:
         qf_loss.backward()
         self.critic_optimizer.step()
         self.encoder_optimizer.step()
-        stats = {"qf_loss": qf_loss.detach() / self.args.num_critics, "q_values": q_values.detach().mean(),
-                 "q_ensemble_std": q_values.detach().std(dim=0).mean() if self.args.num_critics > 1 else
-                 torch.zeros((), device=self.device)}
+        stats = {"qf_loss_sum": qf_loss.detach(), "q_values": q_values.detach()}  # summarised by `logged`
         if self.args.adaptive_rr:  # Adaptive RR's FAU: share of positive units in the Q heads' hidden layers
             active = sum((a.detach() > 0).sum() for a in activations[1:])
             self.fau_sum += active / sum(a.numel() for a in activations[1:])
@@ -598,6 +596,15 @@ class VisualScaleAC:
         self.actor_optimizer.step()
         self.critic.requires_grad_(True)
         return {"actor_loss": actor_loss.detach()}
+
+    def logged(self, stats: dict) -> dict:
+        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        them): qf_loss is the heads' mean MSE, q_ensemble_std their spread."""
+        q_values = stats["q_values"]
+        spread = q_values.std(dim=0).mean() if self.args.num_critics > 1 else torch.zeros((), device=self.device)
+        out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
+               "q_ensemble_std": spread}
+        return {**out, **({"actor_loss": stats["actor_loss"]} if "actor_loss" in stats else {})}
 
     def update(self, rb: "FrameReplayBuffer", with_actor: bool) -> dict:
         """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides)."""
@@ -761,7 +768,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 schedule.record_initial_fau(agent)
                 check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
                 if global_step % args.log_interval == 0:
-                    log.losses(stats, global_step, frames=frames_done, gradient_updates=num_updates,
+                    log.losses(agent.logged(stats), global_step, frames=frames_done, gradient_updates=num_updates,
                                actor_updates=actor_updates, replay_ratio=schedule.replay_ratio,
                                exploration_std=agent.std)
 

@@ -466,8 +466,7 @@ class ScaleAC:
         self.q_optimizer.zero_grad(set_to_none=True)
         qf_loss.backward()
         self.q_optimizer.step()
-        return {"qf_loss": qf_loss.detach() / self.args.num_critics, "q_values": q_values.detach().mean(),
-                "q_ensemble_std": q_values.detach().std(dim=0).mean()}
+        return {"qf_loss_sum": qf_loss.detach(), "q_values": q_values.detach()}  # summarised by `logged`
 
     @torch.no_grad()
     def update_target(self) -> None:
@@ -484,7 +483,7 @@ class ScaleAC:
         actor_loss.backward()
         self.actor_optimizer.step()
         self.qf.requires_grad_(True)
-        stats = {"actor_loss": actor_loss.detach(), "entropy": -log_prob.detach().mean()}
+        stats = {"actor_loss": actor_loss.detach(), "log_prob": log_prob.detach()}
         if self.args.autotune:
             alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
             self.alpha_optimizer.zero_grad(set_to_none=True)
@@ -503,6 +502,16 @@ class ScaleAC:
         if with_actor:
             stats.update(self.update_actor(data))  # Line 15, Eq. (11)
         return stats
+
+    def logged(self, stats: dict) -> dict:
+        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        them): qf_loss is the critics' mean MSE, q_ensemble_std their spread."""
+        q_values = stats["q_values"]
+        out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
+               "q_ensemble_std": q_values.std(dim=0).mean(), "alpha": self.alpha}
+        if "log_prob" in stats:
+            out.update(actor_loss=stats["actor_loss"], entropy=-stats["log_prob"].mean())
+        return {**out, **({"alpha_loss": stats["alpha_loss"]} if "alpha_loss" in stats else {})}
 
     def shrink_perturb(self, networks: str) -> None:
         """Line 19: Eq. (6) on the actor and/or Eq. (7) on the critics, towards theta_0 / phi_0."""
@@ -595,7 +604,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 critic_updates += args.replay_ratio
                 check_finite(stats, agent, global_step, critic_updates, checkpoints.path)  # appendix
                 if global_step % args.log_interval == 0:
-                    log.losses({**stats, "alpha": agent.alpha}, global_step, gradient_updates=critic_updates,
+                    log.losses(agent.logged(stats), global_step, gradient_updates=critic_updates,
                                actor_updates=actor_updates)
 
             # measurements see the agent as trained up to step t: before an S&P that falls on it

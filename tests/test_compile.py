@@ -59,7 +59,7 @@ def test_compiled_scaleac_update_matches_eager(inductor_uses_torch_random):
     stats_e = env_steps(eager, rb_e, args_e)
     torch.manual_seed(1)
     stats_c = env_steps(compiled, rb_c, args_c)
-    torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(stats_c["qf_loss_sum"], stats_e["qf_loss_sum"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
     assert_state_agents_close(eager, compiled)
 
@@ -78,7 +78,7 @@ def test_compiled_sac_update_matches_eager(inductor_uses_torch_random):
             stats = step()
         agents.append((agent, stats))
     (eager, stats_e), (compiled, stats_c) = agents
-    torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(stats_c["qf_losses"], stats_e["qf_losses"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
     assert_state_agents_close(eager, compiled)
 
@@ -100,7 +100,7 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
             stats = step()
         results.append((agent, stats))
     (eager, stats_e), (compiled, stats_c) = results
-    torch.testing.assert_close(stats_c["qf_loss"], stats_e["qf_loss"], rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(stats_c["qf_loss_sum"], stats_e["qf_loss_sum"], rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
     # an Adam step moves a weight by at most about lr: a rounding-level gradient of the other sign
     # can put the two runs 2 lr apart per step on such a weight, and no further

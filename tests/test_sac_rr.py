@@ -371,7 +371,8 @@ def test_qf_loss_is_the_mean_over_critics_and_each_is_logged():
     data = filled_buffer().sample(32)
     target = agent.critic_target(data, noise=torch.zeros(32, 2))
     q_values = agent.qf(data["obs"], data["actions"]).detach()
-    stats = agent.update_critic(data, noise=torch.zeros(32, 2))
+    stats = agent.logged(agent.update_critic(data, noise=torch.zeros(32, 2)))
     for i, key in enumerate(["qf1_loss", "qf2_loss"]):
         torch.testing.assert_close(stats[key], (q_values[i] - target).pow(2).mean())
+        torch.testing.assert_close(stats[f"qf{i + 1}_values"], q_values[i].mean())
     torch.testing.assert_close(stats["qf_loss"], (stats["qf1_loss"] + stats["qf2_loss"]) / 2)

@@ -173,6 +173,8 @@ class Args:
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
     """capture the whole update step as a CUDA graph: no host sync inside an update (needs CUDA)"""
+    tf32: bool = False
+    """TF32 matmuls and convolutions on CUDA (faster on Ampere and later, 10-bit mantissas); off: full FP32"""
 
     def __post_init__(self):
         self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
@@ -1057,6 +1059,8 @@ def start_run(args: Args, run_dir: Optional[str]):
         torch.set_num_threads(args.num_threads)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    # one precision for encoder and critics: torch's defaults are TF32 convolutions but FP32 matmuls
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
     if device.type == "cpu":
         keep_freed_cpu_memory()
     return args, run_dir, checkpoint, device, resolved
@@ -1215,7 +1219,7 @@ class FrameRunLog(RunLog):
 CHECKPOINT_NAME = "checkpoint.pt"
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name"}  # may change on resume; every other flag must match the checkpoint
+                   "run_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
 RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 

@@ -376,3 +376,15 @@ def test_qf_loss_is_the_mean_over_critics_and_each_is_logged():
         torch.testing.assert_close(stats[key], (q_values[i] - target).pow(2).mean())
         torch.testing.assert_close(stats[f"qf{i + 1}_values"], q_values[i].mean())
     torch.testing.assert_close(stats["qf_loss"], (stats["qf1_loss"] + stats["qf2_loss"]) / 2)
+
+
+def test_one_precision_for_matmuls_and_convolutions(tmp_path):
+    """torch's defaults differ (TF32 convolutions, FP32 matmuls): a run sets both from --tf32."""
+    defaults = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
+    try:
+        for tf32 in (True, False):
+            sac_rr.train(tiny_args(total_timesteps=20, learning_starts=10, batch_size=8, tf32=tf32),
+                         run_dir=str(tmp_path / str(tf32)))
+            assert torch.backends.cuda.matmul.allow_tf32 is tf32 and torch.backends.cudnn.allow_tf32 is tf32
+    finally:
+        torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32 = defaults

@@ -17,7 +17,10 @@ Each side runs in its own fresh worker process (only one runs at a time), so tha
 process-wide settings its script would have: ours the scripts' CPU allocator settings
 (`keep_freed_cpu_memory()`, and `updates_on_the_heap()` for pixels: what their `train()` does on
 CPU), the plain reference glibc's defaults. The rows marked "(one process)" put both sides under
-the same settings, to show how much of a ratio is the code and how much the allocator.
+the same settings, to show how much of a ratio is the code and how much the allocator. Every
+worker runs under what the scripts' default flags set: deterministic mode (`seed_everything` with
+`--torch-deterministic`) and full FP32 matmuls and convolutions (no `--tf32`). Besides replay ratio
+20 (REDQ's), ScaleAC runs at 64, the user's command (`--env-id Humanoid-v5 --replay-ratio 64`).
 
 On CUDA (`--device cuda`) the `--cudagraphs` rows come first and every row is also printed to
 stderr as soon as it is measured. FLOPs of a `--compile` or `--cudagraphs` row are counted on the
@@ -261,9 +264,10 @@ def fill(buffer_add, obs_dim, act_dim, n=20_000):
                    rng.standard_normal(obs_dim), False)
 
 
-def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None):
+def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ratio=None):
     extra = extra or {}
-    args = scaleac_state.Args(replay_ratio=policy_update_interval if policy_update_interval > 1 else 20, **extra)
+    replay_ratio = replay_ratio or (policy_update_interval if policy_update_interval > 1 else 20)
+    args = scaleac_state.Args(replay_ratio=replay_ratio, **extra)
     agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE, -float(act_dim))
     rb = scaleac_state.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
     fill(rb.add, obs_dim, act_dim)
@@ -440,8 +444,9 @@ def worker_main(conn, device: str, threads: int, keep_freed: bool) -> None:
     global DEVICE
     DEVICE = torch.device(device)
     torch.set_num_threads(threads)
-    torch.manual_seed(0)
-    np.random.seed(0)
+    # what the scripts set with their default flags: deterministic mode, full FP32 (no --tf32)
+    scaleac_state.seed_everything(0, torch_deterministic=True)
+    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = False
     if keep_freed and DEVICE.type == "cpu":
         scaleac_state.keep_freed_cpu_memory()  # as the scripts' train() does on CPU
     runs, infos, specs = {}, {}, {}
@@ -597,6 +602,13 @@ def main():
                             (tuned, "scaleac", dict(obs_dim=obs_dim, act_dim=act_dim, policy_update_interval=t_theta)),
                             (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=10,
                                                     policy_update_interval=t_theta))))
+    if not opts.quick:  # the user's command: Humanoid at replay ratio 64 (actor at updates 20, 40, 60 and 64)
+        obs_dim, act_dim = SIZES["Humanoid"]
+        configs.append((f"scaleac_state Humanoid ({obs_dim}, {act_dim}) T_theta=20, replay ratio 64",
+                        (tuned, "scaleac", dict(obs_dim=obs_dim, act_dim=act_dim, policy_update_interval=20,
+                                                replay_ratio=64)),
+                        (default, "plain", dict(obs_dim=obs_dim, act_dim=act_dim, num_critics=10,
+                                                policy_update_interval=20))))
     for size_name in (["Hopper"] if opts.quick else ["Hopper", "Humanoid"]):
         obs_dim, act_dim = SIZES[size_name]
         configs.append((f"sac_rr {size_name} ({obs_dim}, {act_dim})", (tuned, "sac", dict(obs_dim=obs_dim, act_dim=act_dim)),
@@ -615,10 +627,11 @@ def main():
                         (default, "plain", plain_hopper)))
     if DEVICE.type == "cuda":  # the GPU path first: the whole update as one CUDA graph
         graphed = []
-        for size_name in ("Hopper", "Humanoid"):
+        for size_name, replay_ratio in (("Hopper", 20), ("Humanoid", 20), ("Humanoid", 64)):
             size = dict(obs_dim=SIZES[size_name][0], act_dim=SIZES[size_name][1])
-            graphed.append((f"scaleac_state {size_name} T_theta=20, --cudagraphs",
-                            (tuned, "scaleac", dict(size, policy_update_interval=20, extra={"cudagraphs": True})),
+            graphed.append((f"scaleac_state {size_name} T_theta=20, replay ratio {replay_ratio}, --cudagraphs",
+                            (tuned, "scaleac", dict(size, policy_update_interval=20, replay_ratio=replay_ratio,
+                                                    extra={"cudagraphs": True})),
                             (default, "plain", dict(size, num_critics=10, policy_update_interval=20))))
         graphed.append(("sac_rr Hopper, --cudagraphs", (tuned, "sac", dict(hopper, extra={"cudagraphs": True})),
                         (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1))))

@@ -118,3 +118,26 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
     # updates, the conv gradients being taken at weights that already differ by up to 2 lr)
     for m, n in zip(moments_e, moments_c):
         assert (n - m).abs().max() <= 5e-2 * m.abs().max(), (float((n - m).abs().max()), float(m.abs().max()))
+
+
+# (graphs, breaks) of one critic + actor update today (docs/scaleac_state.md): breaks at each zero_grad,
+# each backward and (sac_rr) the critics' requires_grad_ switch; the counts may fall, never rise
+MAX_GRAPHS_AND_BREAKS = {"sac_rr": (8, 7), "scaleac_state": (9, 8)}
+
+
+@pytest.mark.parametrize("module", [sac_rr, sa], ids=["sac_rr", "scaleac_state"])
+def test_dynamo_splits_an_update_into_a_bounded_number_of_graphs(module):
+    """torch._dynamo.explain traces the update step (no inductor compile): a change that adds graph
+    breaks (a host read, an untraceable call) raises the count above today's."""
+    torch.manual_seed(0)
+    args = module.Args(hidden_dim=16, batch_size=16, **({"num_critics": 3} if module is sa else {}))
+    cls = module.SAC if module is sac_rr else module.ScaleAC
+    extra = (-2.0,) if module is sa else ()
+    agent = cls(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"), *extra)
+    rb = fill_state_buffer(module.ReplayBuffer(100, 5, 2, "cpu"), 100, 5, 2)
+    step = module.make_update_step(agent, rb, args, with_actor=True)  # eager: explain does the tracing
+    step()
+    explained = torch._dynamo.explain(step)()
+    max_graphs, max_breaks = MAX_GRAPHS_AND_BREAKS[module.SCRIPT]
+    assert explained.graph_count <= max_graphs and explained.graph_break_count <= max_breaks, explained.break_reasons
+    assert explained.graph_count >= 1

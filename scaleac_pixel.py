@@ -729,7 +729,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, episode=episode,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
             needs_reset=True), schedule=schedule_state(schedule), by_frame=log.by_frame_after(global_step))
-        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}")
+        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
 
     with log, stop_signals() as stop:
         needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
@@ -1135,6 +1135,7 @@ class RunLog:
         self.writer.close()
 
     def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
         if self.lines:
             print(line, flush=True)
         elif with_bar:
@@ -1171,7 +1172,7 @@ class RunLog:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                 f"SPS={self.sps(step):g}")
+                 f"SPS={self.sps(step):g}", with_bar=True)
         if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
             from moviepy import ImageSequenceClip
 

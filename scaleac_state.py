@@ -577,7 +577,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
             shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
             needs_reset=True))
-        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}")
+        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
 
     with log, stop_signals() as stop, closing(env), closing(eval_env):
         needs_reset = True
@@ -933,6 +933,7 @@ class RunLog:
         self.writer.close()
 
     def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
         if self.lines:
             print(line, flush=True)
         elif with_bar:
@@ -969,7 +970,7 @@ class RunLog:
         mean = float(np.mean(returns))
         self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
         self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                 f"SPS={self.sps(step):g}")
+                 f"SPS={self.sps(step):g}", with_bar=True)
         if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
             from moviepy import ImageSequenceClip
 

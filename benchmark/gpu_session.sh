@@ -76,27 +76,28 @@ for way in "${WAYS[@]}"; do
     tag=${way#--}
     stage "2_user_command_$tag" 70 "${USER_CMD[@]}" "${flags[@]}" --no-progress-bar --log-interval 100 \
         --run-name "gpu_session_$tag" --exp-name "gpu_session_$tag"
-    grep -h "eval/episodic_return" "$OUT/2_user_command_$tag.txt" | tail -n 1 | sed "s/^/  $tag: /" >> "$SUMMARY"
+    grep -h "SPS=" "$OUT/2_user_command_$tag.txt" | tail -n 1 | sed "s/^/  $tag: /" >> "$SUMMARY"
     rm -rf "runs/gpu_session_$tag"
 done
 
 stage 3_strict 60 "${PYTEST[@]}" tests/test_gpu_strict.py
 grep -h "GiB\|passed\|failed" "$OUT/3_strict.txt" | sed 's/^/  /' >> "$SUMMARY"
 
-if [ "$DRY" = 1 ]; then
-    SPEED=(python3 benchmark/update_speed.py --device cpu --threads 1 --windows 1 --window-updates 2 --no-compile)
+if [ "$DRY" = 1 ]; then  # one Humanoid row on CPU: the pixel rows alone would take minutes there
+    SPEED=(python3 benchmark/update_speed.py --device cpu --threads 1 --windows 1 --window-updates 2 --no-compile
+           --only "replay ratio 64")
 else
-    SPEED=(python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 --no-compile)
+    SPEED=(python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 --no-compile
+           --only "Humanoid (348, 17) T_theta=20" "Humanoid T_theta=20" "scaleac_pixel N=10 (batch")
 fi
-stage 4_update_speed 90 "${SPEED[@]}" --only "Humanoid (348, 17) T_theta=20" "Humanoid T_theta=20" \
-    "scaleac_pixel N=10 (batch"
-grep -h "^| " "$OUT/4_update_speed.txt" >> "$SUMMARY"
+stage 4_update_speed 90 "${SPEED[@]}"
+grep -h "^  done (" "$OUT/4_update_speed.txt" >> "$SUMMARY"  # each row as it ended (a capped stage keeps them)
 
 LEFT=$(( 460 - ($(date +%s) - START) ))
 if [ "$DRY" != 1 ] && [ "$LEFT" -gt 60 ]; then
     stage 5_compile "$LEFT" python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 \
         --only compile
-    grep -h "^| " "$OUT/5_compile.txt" >> "$SUMMARY"
+    grep -h "^  done (" "$OUT/5_compile.txt" >> "$SUMMARY"
 else
     echo "5_compile: skipped ($LEFT s left$([ "$DRY" = 1 ] && echo ', dry run'))" >> "$SUMMARY"
 fi

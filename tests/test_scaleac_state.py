@@ -376,10 +376,11 @@ def test_smoke_redq_preset():
 def test_scaleac_learns_inverted_pendulum():
     """Fixed seed: ScaleAC (S&P, RAS and the REDQ ensemble all on) balances the pendulum for the whole
     episode (1000) by 4000 env steps; random play scores about 25. T_theta = 1 instead of MuJoCo's 20,
-    so that the actor gets enough updates within a CI-sized budget."""
+    so that the actor gets enough updates within a CI-sized budget; N = 5 critics, not 10: half the
+    FLOPs, and it still learns (at replay ratio 4 it reaches only ~70 by then)."""
     args = sa.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=4000, learning_starts=1000, replay_ratio=8,
-                   hidden_dim=64, policy_update_interval=1, eval_interval=4000, eval_episodes=5, dormant_interval=0,
-                   progress_bar=False)
+                   num_critics=5, hidden_dim=64, policy_update_interval=1, eval_interval=4000, eval_episodes=5,
+                   dormant_interval=0, progress_bar=False)
     out = sa.train(args)
     assert out["shrink_perturb_steps"] == [2000, 4000]
     assert out["last_eval"] >= 500.0

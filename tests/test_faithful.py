@@ -939,13 +939,17 @@ def test_state_after_shrink_perturb_dormant_is_that_of_the_lerped_parameters(mon
     theta_0, computed here from the parameters recorded just before the event, on the same sample."""
     calls = recorded_dormant(sa, sa.ScaleAC, monkeypatch)
     out = sa.train(state_args(sa, total_timesteps=130, learning_starts=100, replay_ratio=2, num_critics=3,
-                              shrink_perturb_interval=120, shrink_perturb_alpha=0.5,
+                              shrink_perturb_interval=120, shrink_perturb_alpha=0.8,
                               shrink_perturb_networks="critic+actor", dormant_interval=1000))
     assert out["shrink_perturb_steps"] == [120] and len(calls) == 2
-    (before_params, data, before), (_, _, after) = calls
+    (before_params, data, before), (measured_params, _, after) = calls
     monkeypatch.undo()
     agent = out["agent"]
-    lerped = {name: [0.5 * p + 0.5 * p0 for p, p0 in zip(before_params[name], agent.initial_params[name])]
+    # alpha = 0.8, not 0.5: an interpolation the wrong way round (0.2 theta + 0.8 theta_0) must differ
+    lerped = {name: [0.8 * p + 0.2 * p0 for p, p0 in zip(before_params[name], agent.initial_params[name])]
               for name in ("actor", "qf")}
+    for name in lerped:  # what was measured: the lerped parameters (the ratios alone are too coarse to tell)
+        for got, want in zip(measured_params[name], lerped[name]):
+            torch.testing.assert_close(got, want)
     load_params(agent, lerped)
     assert after == agent.dormant(data, 0.01) and before != after

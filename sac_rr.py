@@ -471,7 +471,9 @@ class SAC:
                "qf1_values": q_values[0].mean(), "qf2_values": q_values[1].mean(), "alpha": self.alpha}
         if "log_prob" in stats:
             out.update(actor_loss=stats["actor_loss"], entropy=-stats["log_prob"].mean())
-        return {**out, **({"alpha_loss": stats["alpha_loss"]} if "alpha_loss" in stats else {})}
+        if "alpha_loss" in stats:
+            out["alpha_loss"] = stats["alpha_loss"]
+        return out
 
     @torch.no_grad()
     def reset(self) -> None:
@@ -1155,16 +1157,19 @@ def non_finite_parameters(modules: dict) -> list:
 
 
 def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step whose last update's losses are not finite: a parameter
-    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves)."""
+    """Stops the run at the first env step whose last update's outputs are not finite: a parameter
+    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves).
+    The message names the logged tags (`agent.logged`) that are not finite."""
     if not stats or bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
         return
-    bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
+    logged = agent.logged(stats)
+    bad = [f"losses/{key}" for key, value in logged.items() if not torch.isfinite(value).all()]
     params = non_finite_parameters(agent.param_groups())
     kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
         "no checkpoint was written"
-    raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {global_step} (after {num_updates} gradient "
-                         f"updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
+    raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
+                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; "
+                         f"{kept}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -428,6 +428,10 @@ class FrameReplayBuffer:
         self.valid[c] = True
         self._write_frame(next_frame, self.last_position + 1)
 
+    def has_samples(self) -> bool:
+        """Whether any slot can be sampled yet (a host read: asked at measurements only)."""
+        return bool(self.valid.any())
+
     def stack(self, slots: torch.Tensor) -> torch.Tensor:
         """[B, 3k, H, W] uint8: frames t-k+1..t of each slot's episode, the first frame repeated."""
         back = torch.arange(self.frame_stack - 1, -1, -1, device=self.device)  # k-1, ..., 0
@@ -606,7 +610,9 @@ class VisualScaleAC:
         spread = q_values.std(dim=0).mean() if self.args.num_critics > 1 else torch.zeros((), device=self.device)
         out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
                "q_ensemble_std": spread}
-        return {**out, **({"actor_loss": stats["actor_loss"]} if "actor_loss" in stats else {})}
+        if "actor_loss" in stats:
+            out["actor_loss"] = stats["actor_loss"]
+        return out
 
     def update(self, rb: "FrameReplayBuffer", with_actor: bool) -> dict:
         """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides)."""
@@ -775,8 +781,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                                exploration_std=agent.std)
 
             # measurements see the agent as trained up to step t: before an S&P that falls on it
-            measurable = lambda: args.dormant_interval and bool(rb.valid.any())  # a host read: measurements only
-            if args.dormant_interval and global_step % args.dormant_interval == 0 and measurable():
+            if args.dormant_interval and global_step % args.dormant_interval == 0 and rb.has_samples():
                 data = rb.sample(args.dormant_batch_size, measure_rng)
                 log.scalars(agent.dormant(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
@@ -787,7 +792,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable() else None
+                measurable = args.dormant_interval and rb.has_samples()
+                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
                 if data is not None:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_shrink_perturb")
                 agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
@@ -1418,16 +1424,19 @@ def non_finite_parameters(modules: dict) -> list:
 
 
 def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step whose last update's losses are not finite: a parameter
-    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves)."""
+    """Stops the run at the first env step whose last update's outputs are not finite: a parameter
+    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves).
+    The message names the logged tags (`agent.logged`) that are not finite."""
     if not stats or bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
         return
-    bad = [f"losses/{key}" for key, value in stats.items() if not torch.isfinite(value).all()]
+    logged = agent.logged(stats)
+    bad = [f"losses/{key}" for key, value in logged.items() if not torch.isfinite(value).all()]
     params = non_finite_parameters(agent.param_groups())
     kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
         "no checkpoint was written"
-    raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {global_step} (after {num_updates} gradient "
-                         f"updates); non-finite parameters in: {', '.join(params) or 'none'}; {kept}")
+    raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
+                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; "
+                         f"{kept}")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -32,8 +32,8 @@ def state_agent(module, **extra):
     torch.manual_seed(0)
     args = module.Args(hidden_dim=32, batch_size=32, **extra)
     cls = module.SAC if module is sac_rr else module.ScaleAC
-    agent = cls(5, 2, -np.ones(2), np.ones(2), args, DEVICE, -2.0) if module is sa else \
-        cls(5, 2, -np.ones(2), np.ones(2), args, DEVICE)
+    target_entropy = (-2.0,) if module is sa else ()
+    agent = cls(5, 2, -np.ones(2), np.ones(2), args, DEVICE, *target_entropy)
     rb = fill_state_buffer(module.ReplayBuffer(600, 5, 2, DEVICE), 300, 5, 2)
     return agent, rb, args
 

@@ -9,7 +9,6 @@
 #                       --adaptive-rr
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
-import contextlib
 import ctypes
 import importlib.util
 import functools
@@ -20,6 +19,7 @@ import signal
 import sys
 import time
 from collections import deque
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
@@ -737,7 +737,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             needs_reset=True), schedule=schedule_state(schedule), by_frame=log.by_frame_after(global_step))
         log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
 
-    with log, stop_signals() as stop:
+    with closing(log), stop_signals() as stop:
         needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
         for global_step in range(global_step + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
             if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
@@ -839,9 +839,7 @@ def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, fr
 # resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
 # The definitions the scripts share are the same text in each (tests/test_shared_blocks.py).
 # =============================================================================================
-# ---------------------------------------------------------------------------------------------
-# Environment: DMC rendered to 84x84 RGB frames, action repeat; frames are stacked by the caller
-# ---------------------------------------------------------------------------------------------
+# -- Environment: DMC as 84x84 RGB frames with action repeat (the caller stacks them) ---------
 class PixelDMCEnv(gym.Env):
     """A DeepMind Control task seen through its camera. Each step repeats the action
     `action_repeat` times (rewards summed, stopping at the episode's end) and returns one uint8
@@ -928,9 +926,7 @@ class FrameStack:
         return np.concatenate(list(self.frames), axis=0)
 
 
-# ---------------------------------------------------------------------------------------------
-# Input checks: one line naming the flag, before any rendering starts
-# ---------------------------------------------------------------------------------------------
+# -- Input checks: one line naming the flag, before any rendering starts -----------------------
 def rendering_error(error: Exception) -> RuntimeError:
     first_line = (str(error).strip().splitlines() or [""])[0]
     return RuntimeError(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
@@ -946,13 +942,10 @@ def import_suite():
     return suite
 
 
-DMC_PREFIX, DMC_SUFFIX = "dm_control/", "-v0"  # Shimmy's and CleanRL's spelling: dm_control/hopper-hop-v0
-
-
 def canonical_env_id(env_id: str) -> str:
-    """`dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
-    if env_id.startswith(DMC_PREFIX) and env_id.endswith(DMC_SUFFIX):
-        return env_id[len(DMC_PREFIX):-len(DMC_SUFFIX)]
+    """Shimmy's and CleanRL's `dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
+    if env_id.startswith("dm_control/") and env_id.endswith("-v0"):
+        return env_id.removeprefix("dm_control/").removesuffix("-v0")
     return env_id
 
 
@@ -1034,9 +1027,7 @@ def validate_args(args: Args) -> dict:
     return resolved
 
 
-# ---------------------------------------------------------------------------------------------
-# Starting a run: checks, resume, run directory, seeds
-# ---------------------------------------------------------------------------------------------
+# -- Starting a run: checks, resume, run directory, seeds --------------------------------------
 def start_run(args: Args, run_dir: Optional[str]):
     """(args, run_dir, checkpoint or None, device, resolved defaults), with the flags checked (on
     --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
@@ -1084,24 +1075,21 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 
-class stop_signals:
+@contextmanager
+def stop_signals():
     """While the block runs, SIGTERM / SIGINT (pre-emption, Ctrl-C) are noted in the list it gets,
     so the loop can finish its step, checkpoint and stop."""
-
-    def __enter__(self) -> list:
-        self.received, self.previous = [], {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            self.previous[sig] = signal.signal(sig, lambda signum, frame: self.received.append(signum))
-        return self.received
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self.previous.items():
+    received = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
+                for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield received
+    finally:
+        for sig, handler in previous.items():
             signal.signal(sig, handler)
 
 
-# ---------------------------------------------------------------------------------------------
-# Logging: TensorBoard (W&B with --track), the progress bar, SPS
-# ---------------------------------------------------------------------------------------------
+# -- Logging: TensorBoard (W&B with --track), the progress bar, SPS ----------------------------
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
@@ -1133,10 +1121,7 @@ class RunLog:
         self.started, self.last_episode_line = time.time(), -math.inf
         self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
 
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
+    def close(self) -> None:
         self.progress.close()
         self.writer.close()
 
@@ -1220,9 +1205,7 @@ class FrameRunLog(RunLog):
         return self.by_frame
 
 
-# ---------------------------------------------------------------------------------------------
-# Checkpoints (written atomically, read without running code) and the non-finite guard
-# ---------------------------------------------------------------------------------------------
+# -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
 CHECKPOINT_NAME = "checkpoint.pt"
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
@@ -1308,12 +1291,6 @@ def load_schedule_state(schedule: UpdateSchedule, state: dict) -> None:
     schedule.last_fau, schedule.switched_at = state["last_fau"], state["switched_at"]
 
 
-def generator_state(rng) -> list:
-    """A NumPy RandomState's state as a tensor and plain numbers (what weights_only loads)."""
-    name, keys, pos, has_gauss, gauss = rng.get_state()
-    return [name, torch.from_numpy(keys.copy()), int(pos), int(has_gauss), float(gauss)]
-
-
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     """torch's generators (CUDA's of the training device only), the measurements' own, the training
     env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
@@ -1324,7 +1301,8 @@ def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     if device.type == "cuda":
         states["cuda"] = torch.cuda.get_rng_state(device)
     if hasattr(env.unwrapped, "_env"):  # a DMC task: its own RandomState
-        states["dmc_task"] = generator_state(env.unwrapped._env.task.random)
+        states["dmc_task"] = [v.tolist() if isinstance(v, np.ndarray) else v
+                              for v in env.unwrapped._env.task.random.get_state()]  # plain data: weights_only
     return states
 
 
@@ -1339,8 +1317,7 @@ def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> N
     env.unwrapped.np_random.bit_generator.state = states["env"]
     env.action_space.np_random.bit_generator.state = states["action_space"]
     if "dmc_task" in states:
-        name, keys, pos, has_gauss, gauss = states["dmc_task"]
-        env.unwrapped._env.task.random.set_state((name, keys.numpy(), pos, has_gauss, gauss))
+        env.unwrapped._env.task.random.set_state(tuple(states["dmc_task"]))
 
 
 def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
@@ -1424,24 +1401,18 @@ def non_finite_parameters(modules: dict) -> list:
 
 
 def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step whose last update's outputs are not finite: a parameter
-    that went non-finite makes every later loss so (a checkpoint checks the parameters themselves).
-    The message names the logged tags (`agent.logged`) that are not finite."""
-    if not stats or bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
-        return
-    logged = agent.logged(stats)
-    bad = [f"losses/{key}" for key, value in logged.items() if not torch.isfinite(value).all()]
-    params = non_finite_parameters(agent.param_groups())
-    kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
-        "no checkpoint was written"
-    raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
-                         f"{num_updates} gradient updates); non-finite parameters in: {', '.join(params) or 'none'}; "
-                         f"{kept}")
+    """Stops the run at the first env step whose last update's outputs are not finite (a non-finite
+    parameter makes every later loss so; a checkpoint checks the parameters themselves)."""
+    if stats and not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
+        bad = [f"losses/{key}" for key, value in agent.logged(stats).items() if not torch.isfinite(value).all()]
+        kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
+            "no checkpoint was written"
+        raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
+                             f"{num_updates} gradient updates); non-finite parameters in: "
+                             f"{', '.join(non_finite_parameters(agent.param_groups())) or 'none'}; {kept}")
 
 
-# ---------------------------------------------------------------------------------------------
-# Speed: one update as one function (--compile, --cudagraphs); the CPU allocator
-# ---------------------------------------------------------------------------------------------
+# -- Speed: one update as one function (--compile, --cudagraphs); the CPU allocator ------------
 def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, with_actor: bool):
     """`agent.update` (Lines 6-15) as one function of no arguments, so that it can be compiled or
     captured as a CUDA graph whole."""
@@ -1507,7 +1478,7 @@ def keep_freed_cpu_memory() -> None:
         glibc().mallopt(M_TRIM_THRESHOLD, 2**30)
 
 
-@contextlib.contextmanager
+@contextmanager
 def updates_on_the_heap(device):
     """CPU speed: the encoder's activations at batch 256 (40-65 MB) exceed glibc's largest mmap
     threshold, so each update would map and fault them in afresh; while the updates run mmap is
@@ -1522,9 +1493,7 @@ def updates_on_the_heap(device):
             libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
 
 
-# ---------------------------------------------------------------------------------------------
-# Model files (--save-model)
-# ---------------------------------------------------------------------------------------------
+# -- Model files (--save-model) ----------------------------------------------------------------
 def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
     """The final encoder, actor and critic alone (no buffer, no optimizer): small, for evaluation or video."""
     save_checkpoint({"format": 1, "script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": act_dim,

@@ -20,7 +20,7 @@ SHARED = {
     **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id",
                                 "buffer_state", "load_buffer_state", "keep_freed_cpu_memory", "resolve_target_entropy"]},
     **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "RunLog", "rng_states",
-                              "CheckpointError", "NonFiniteError", "generator_state", "set_rng_states", "restore_run",
+                              "CheckpointError", "NonFiniteError", "set_rng_states", "restore_run",
                               "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
                               "non_finite_parameters", "check_finite", "CudaGraphed", "canonical_env_id", "parse_args",
                               "check_flag_rules", "require",

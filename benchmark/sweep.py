@@ -12,8 +12,9 @@ A grid point is (method, env id, replay ratio, seed, variant). Its run directory
 `{out}/runs/{method}__{env}__rr{ratio}__s{seed}[__{variant}]` (the scripts' `--run-name`), so a
 sweep started again skips the points that finished and resumes the others from their checkpoints.
 A finished run gets two small files beside its event file: `scalars.csv` (every logged scalar:
-tag, step, value) and `run.json` (the command, the commit, the machine, the wall time), which are
-all `benchmark/plot.py` needs and all a results folder has to keep.
+tag, step, value) and `run.json` (the command, the commit, the machine, the wall time of all its
+processes, added each minute while one runs, so a sweep that is killed keeps what its runs took),
+which are all `benchmark/plot.py` needs and all a results folder has to keep.
 
 On Slurm, pre-emption and time limits are handled by submitit's checkpointing: the job forwards
 SIGTERM to the script (which writes a checkpoint at the end of the current env step) and is
@@ -49,6 +50,7 @@ METHODS = {
 }
 CHECKPOINT_NAME = "checkpoint.pt"
 SCALARS_NAME, RUN_INFO_NAME = "scalars.csv", "run.json"
+RUN_INFO_INTERVAL_S = 60.0  # how often a running job adds its wall time to run.json
 
 
 @dataclass
@@ -170,7 +172,7 @@ def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finishe
                  "command": " ".join(shlex.quote(os.path.relpath(c, ROOT) if os.path.isabs(c) and c.startswith(ROOT)
                                                  else c) for c in cmd[1:]),
                  "commit": info.get("commit", commit), "machine": machine(),
-                 "wall_s": round(info.get("wall_s", 0.0) + wall_s, 1), "finished": finished,
+                 "wall_s": round(info.get("wall_s", 0.0) + wall_s, 3), "finished": finished,
                  "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) if finished else None})
     if "first_command" not in info:
         info["first_command"] = info["command"]
@@ -200,10 +202,16 @@ class RunJob(Checkpointable):
         os.makedirs(self.out, exist_ok=True)
         cmd = command(self.point, self.out, self.threads)
         commit = git_commit()  # the code the run starts with (a resumed run keeps its first commit)
-        started = time.time()
         self.process = subprocess.Popen(cmd, cwd=self.out)
-        returncode = self.process.wait()
-        write_run_info(run_dir, self.point, cmd, time.time() - started, returncode == 0, commit)
+        returncode, last = None, time.time()
+        while returncode is None:  # wall_s grows while the run goes: a sweep killed with it keeps the time
+            try:
+                returncode = self.process.wait(timeout=RUN_INFO_INTERVAL_S)
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.time()
+            write_run_info(run_dir, self.point, cmd, now - last, returncode == 0, commit)
+            last = now
         if returncode != 0:
             raise RuntimeError(f"{self.point.name}: {' '.join(cmd[1:3])} exited with {returncode}")
         export_scalars(run_dir)

@@ -128,6 +128,34 @@ def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
     np.testing.assert_array_equal(mine["charts/gradient_updates"][1], theirs["charts/gradient_updates"][1])
 
 
+def test_run_info_counts_the_wall_time_while_the_run_goes(tmp_path, monkeypatch):
+    """A sweep killed mid-run (a session's end) must keep what its runs took so far: run.json's
+    wall_s grows while the process runs, and adds each stretch once."""
+    monkeypatch.setattr(sweep, "RUN_INFO_INTERVAL_S", 0.05)
+    monkeypatch.setattr(sweep, "command", lambda point, out, threads: [
+        sys.executable, "-c", "import sys, time; time.sleep(1.5); sys.exit(3)"])
+    point = sweep.Point("sac", "Hopper-v5", 1, 7)
+    job = sweep.RunJob(point, str(tmp_path), threads=1)
+    outcome = []
+    started = time.time()
+    thread = threading.Thread(target=lambda: outcome.append(_capture(job)))
+    thread.start()
+    info_path = tmp_path / "runs" / point.name / "run.json"
+    seen = []
+    while thread.is_alive():
+        if info_path.exists():
+            try:
+                seen.append(json.loads(info_path.read_text())["wall_s"])
+            except json.JSONDecodeError:  # caught mid-write
+                pass
+        time.sleep(0.02)
+    elapsed = time.time() - started
+    assert "exited with 3" in str(outcome[0])
+    assert any(0 < wall < 1.4 for wall in seen)  # written before the process ended
+    info = json.loads(info_path.read_text())
+    assert not info["finished"] and 1.4 <= info["wall_s"] <= elapsed + 0.1  # each stretch counted once
+
+
 def _capture(job):  # the thread's outcome: its return value or its exception
     try:
         return job()

@@ -824,7 +824,7 @@ def start_run(args: Args, run_dir: Optional[str]):
         torch.set_num_threads(args.num_threads)
     seed_everything(args.seed, args.torch_deterministic)
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    # one precision for encoder and critics: torch's defaults are TF32 convolutions but FP32 matmuls
+    # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
     torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
     if device.type == "cpu":
         keep_freed_cpu_memory()

@@ -177,8 +177,9 @@ def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finishe
     if "first_command" not in info:
         info["first_command"] = info["command"]
     os.makedirs(run_dir, exist_ok=True)
-    with open(path, "w") as f:
+    with open(f"{path}.tmp", "w") as f:  # rewritten every minute: a kill mid-write must not lose it
         json.dump(info, f, indent=1)
+    os.replace(f"{path}.tmp", path)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -143,11 +143,8 @@ def test_run_info_counts_the_wall_time_while_the_run_goes(tmp_path, monkeypatch)
     info_path = tmp_path / "runs" / point.name / "run.json"
     seen = []
     while thread.is_alive():
-        if info_path.exists():
-            try:
-                seen.append(json.loads(info_path.read_text())["wall_s"])
-            except json.JSONDecodeError:  # caught mid-write
-                pass
+        if info_path.exists():  # replaced whole, never seen half-written
+            seen.append(json.loads(info_path.read_text())["wall_s"])
         time.sleep(0.02)
     elapsed = time.time() - started
     assert "exited with 3" in str(outcome[0])

@@ -996,13 +996,17 @@ def check_flag_rules(args, rules: list) -> None:
                     allowed + (" or None" if optional else ""), value)
 
 
+class FlagError(ValueError):
+    """A bad flag value: the message names the flag and what it takes."""
+
+
 def require(ok: bool, flag: str, allowed: str, value) -> None:
     if not ok:
-        raise ValueError(f"{flag} must be {allowed} (got {value!r})")
+        raise FlagError(f"{flag} must be {allowed} (got {value!r})")
 
 
 def validate_args(args: Args) -> dict:
-    """A ValueError naming the flag for any bad input; returns the task defaults it resolved."""
+    """A FlagError naming the flag for any bad input; returns the task defaults it resolved."""
     check_flag_rules(args, FLAG_RULES)
     name = args.run_name
     require(name is None or (name not in ("", ".", "..") and "/" not in name and os.sep not in name), "--run-name",
@@ -1033,7 +1037,7 @@ def start_run(args: Args, run_dir: Optional[str]):
     --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
     checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
     if checkpoint:
-        check_resume_flags(args, checkpoint["args"])
+        check_resume_flags(args, checkpoint)
         run_dir = os.path.dirname(checkpoint["path"])
     configure_rendering(args.capture_video)  # before the checks import dm_control
     resolved = validate_args(args)
@@ -1386,9 +1390,13 @@ def load_checkpoint(path: str, script: str, device) -> dict:
     return {**state, "path": path}
 
 
-def check_resume_flags(args: Args, stored: dict) -> None:
+def check_resume_flags(args: Args, checkpoint: dict) -> None:
     """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
-    (a flag newer than the checkpoint takes this run's value)."""
+    (a flag newer than the checkpoint takes this run's value), and a run shorter than the checkpoint's
+    (its smaller replay capacity would drop transitions, and the final save would keep the loss)."""
+    step, stored = checkpoint["run"]["global_step"], checkpoint["args"]
+    require(args.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step ({step})",
+            args.total_timesteps)
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
@@ -1515,7 +1523,7 @@ def load_model(path: str, device="cpu") -> "VisualScaleAC":
 if __name__ == "__main__":
     try:
         train(parse_args(sys.argv[1:]))
-    except (ValueError, CheckpointError, NonFiniteError) as error:
+    except (FlagError, CheckpointError, NonFiniteError) as error:  # ours: one line (others: a traceback)
         sys.exit(f"error: {error}")
     except RuntimeError as error:
         if str(error).startswith("headless rendering"):

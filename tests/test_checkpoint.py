@@ -230,6 +230,30 @@ def test_a_cuda_sized_measurement_generator_is_refused_in_one_line(tmp_path):
         sac_rr.train(tiny_sac(total_timesteps=280, resume=out["checkpoint_path"]))
 
 
+@pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
+def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script, tmp_path, rendering):
+    """A run resumed with --total-timesteps below its checkpoint's step used to build a smaller
+    replay, keep its newest rows, train zero steps and save over the checkpoint: transitions lost
+    for good. It is refused, naming the flag and the step, before anything is written."""
+    if script == "scaleac_pixel":
+        module, args = px, pixel_args(total_timesteps=50)
+    else:
+        module = sac_rr if script == "sac_rr" else sa
+        args = module.Args(env_id="InvertedPendulum-v5", total_timesteps=260, learning_starts=200, batch_size=16,
+                           hidden_dim=16, eval_interval=0, dormant_interval=0, progress_bar=False, checkpoint_interval=0)
+    out = module.train(args)
+    path = out["checkpoint_path"]
+    before, files = open(path, "rb").read(), sorted(os.listdir(out["run_dir"]))
+    step = torch.load(path, weights_only=True)["run"]["global_step"]
+    shorter = module.Args(**{**vars(args), "total_timesteps": step - 10, "resume": out["run_dir"]})
+    with pytest.raises(module.FlagError, match=rf"^--total-timesteps must be at least the checkpoint's global_step "
+                                               rf"\({step}\) \(got {step - 10}\)$"):
+        module.train(shorter)
+    assert open(path, "rb").read() == before and sorted(os.listdir(out["run_dir"])) == files
+    same = module.train(module.Args(**{**vars(shorter), "total_timesteps": step}))  # nothing left to do: allowed
+    assert same["buffer"].size == out["buffer"].size
+
+
 @pytest.mark.parametrize("module", [sac_rr, sa, px])
 def test_a_run_never_draws_from_pythons_or_numpys_global_generator(module, monkeypatch, tmp_path, rendering):
     """Which is why checkpoints do not keep their states: after the seeding, a run with every

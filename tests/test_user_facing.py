@@ -101,6 +101,21 @@ def test_what_tyro_cannot_read_is_tyros_message_and_makes_nothing(tmp_path, scri
 
 
 @pytest.mark.parametrize("script", ["sac_rr.py", "scaleac_state.py", "scaleac_pixel.py"])
+def test_an_error_we_did_not_foresee_keeps_its_traceback(tmp_path, script_path, script):
+    """Only our own errors (a bad flag, a checkpoint, a non-finite value) are one line: a ValueError
+    from a library, or from a reader's edit of the algorithm, prints its whole traceback."""
+    planted = ("import random, runpy, sys\n"
+               "def broken(*args): raise ValueError('planted inside the run')\n"
+               "random.seed = broken  # seed_everything's first call, after the flag checks\n"
+               f"sys.argv = [{script_path(script)!r}, '--total-timesteps', '300', '--learning-starts', '10', '--batch-size', '8']\n"
+               f"runpy.run_path({script_path(script)!r}, run_name='__main__')\n")
+    result = subprocess.run([sys.executable, "-c", planted], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1
+    assert "Traceback (most recent call last)" in result.stderr and "in seed_everything" in result.stderr
+    assert result.stderr.strip().splitlines()[-1] == "ValueError: planted inside the run"
+
+
+@pytest.mark.parametrize("script", ["sac_rr.py", "scaleac_state.py", "scaleac_pixel.py"])
 def test_help_still_prints_the_flags(tmp_path, script_path, script):
     result = subprocess.run([sys.executable, script_path(script), "--help"], cwd=tmp_path, capture_output=True,
                             text=True, timeout=120)

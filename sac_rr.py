@@ -502,18 +502,21 @@ class SAC:
 # ---------------------------------------------------------------------------------------------
 # SR-SAC's reset schedule
 # ---------------------------------------------------------------------------------------------
-def reset_is_due(args: Args, updates_since_reset: int, global_step: int, head_start: bool) -> bool:
+def reset_is_due(args: Args, resolved: dict, updates_since_reset: int, global_step: int, first: bool) -> bool:
     """SR-SAC's schedule (its train_parallel.py): at the first check point (every
     `reset_check_interval` env steps, its evaluation interval) at which more than `reset_interval`
-    updates have passed since the last reset; the count then restarts. `head_start`: before the first
-    reset, SR-SAC's count holds one env step of updates more than ours (its loop updates from its
-    step `learning_starts`, ours from the step after), so its resets fall where SR-SAC's do. With
+    updates have passed since the last reset; the count then restarts. Before the `first` reset on
+    DMC, where SR-SAC's own loop is the reference, its count holds one env step of updates more than
+    ours (it updates from its step `learning_starts`, we from the step after: a head start); on
+    MuJoCo the paper ran SR-SAC in REDQ's loop, which updates from the same step as ours. With
     `reset_check_interval` 0: at the end of every env step whose updates reached the next multiple
     of `reset_interval`."""
     if not args.reset_interval:
         return False
     if args.reset_check_interval == 0:
         return updates_since_reset >= args.reset_interval
+    learning_starts = resolved["learning_starts"]
+    head_start = resolved["suite"] == "dmc" and first and 0 < learning_starts <= global_step
     count = updates_since_reset + (args.replay_ratio if head_start else 0)
     return count > args.reset_interval and global_step % args.reset_check_interval == 0
 
@@ -595,8 +598,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                                                     args.seed + 10_000 + global_step, frames), global_step, frames)
 
             # SR-SAC: the full reset, after this step's measurements (as SR-SAC's code evaluates first)
-            head_start = not reset_steps and learning_starts > 0  # SR-SAC's count before its first reset
-            if reset_is_due(args, updates_since_reset, global_step, head_start):
+            if reset_is_due(args, resolved, updates_since_reset, global_step, first=not reset_steps):
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
                 if data is not None:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_reset")

@@ -151,13 +151,16 @@ def test_exact_reset_schedule_follows_multiples_of_the_interval():
 
 
 def sr_sac_reset_steps(replay_ratio: int, start_training: int, last_step: int, reset_interval: int = 2_560_000,
-                       eval_interval: int = 5000) -> list:
+                       eval_interval: int = 5000, first_update_step=None) -> list:
     """The env steps at which SR-SAC's train_parallel.py resets, its loop's bookkeeping line by line:
     `for i in range(1, max_steps + 1)`: random actions while `i < start_training`, updates when
-    `i >= start_training`, then `if update_count > reset_interval and i % eval_interval == 0`."""
+    `i >= start_training`, then `if update_count > reset_interval and i % eval_interval == 0`.
+    `first_update_step` start_training + 1: the same rule in REDQ's loop (the paper's SR-SAC on
+    MuJoCo, App. B.1), whose first updates come at its (start_steps + 1)-th env step, as ours."""
+    first_update_step = start_training if first_update_step is None else first_update_step
     update_count, resets = 0, []
     for i in range(1, last_step + 1):
-        if i >= start_training:
+        if i >= first_update_step:
             update_count += replay_ratio
         if update_count > reset_interval and i % eval_interval == 0:
             resets.append(i)
@@ -165,32 +168,56 @@ def sr_sac_reset_steps(replay_ratio: int, start_training: int, last_step: int, r
     return resets
 
 
-@pytest.mark.parametrize("replay_ratio", [8, 16, 32, 64, 128])
-def test_sr_sac_reset_points_equal_sr_sac_codes_at_every_ratio_of_its_sweep(replay_ratio):
-    """The DMC defaults (10000 random steps, 2.56M updates, checks every 5000 steps): our loop's
-    bookkeeping with reset_is_due gives the steps SR-SAC's code gives (RR 128: 30000, 55000, 80000)."""
-    args = sac_rr.Args(env_id="humanoid-run", replay_ratio=replay_ratio, reset_interval=2_560_000)
-    learning_starts = sac_rr.suite_defaults(args)["learning_starts"]
-    last_step = learning_starts + 3 * 2_560_000 // replay_ratio + 20_000  # three resets and more
+def our_reset_steps(args, last_step: int) -> list:
+    """train's bookkeeping step by step (updates from learning_starts + 1), with reset_is_due."""
+    resolved = sac_rr.suite_defaults(args)
     since, resets = 0, []
-    for step in range(learning_starts + 1, last_step + 1):  # train's bookkeeping, step by step
-        since += args.replay_ratio
-        if sac_rr.reset_is_due(args, since, step, head_start=not resets):
+    for step in range(1, last_step + 1):
+        if step > resolved["learning_starts"]:
+            since += args.replay_ratio
+        if sac_rr.reset_is_due(args, resolved, since, step, first=not resets):
             resets.append(step)
             since = 0
-    expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step)
-    assert resets == expected and len(resets) >= 3
+    return resets
+
+
+@pytest.mark.parametrize("replay_ratio", [8, 16, 32, 64, 128])
+@pytest.mark.parametrize("env_id", ["humanoid-run", "Humanoid-v5"])
+def test_sr_sac_reset_points_equal_the_reference_loops_at_every_ratio_of_its_sweep(replay_ratio, env_id):
+    """The suite defaults (DMC: 10000 random steps, MuJoCo: 5000; 2.56M updates, checks every 5000
+    steps): on DMC the steps SR-SAC's own loop gives, on MuJoCo those of its rule in REDQ's loop
+    (RR 128: 30000, 55000, 80000 on both; without the head start DMC would wait for 35000, and with
+    it MuJoCo would reset at 25000)."""
+    args = sac_rr.Args(env_id=env_id, replay_ratio=replay_ratio, reset_interval=2_560_000)
+    learning_starts = sac_rr.suite_defaults(args)["learning_starts"]
+    last_step = learning_starts + 3 * 2_560_000 // replay_ratio + 20_000  # three resets and more
+    dmc = env_id == "humanoid-run"
+    expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step,
+                                  first_update_step=None if dmc else learning_starts + 1)
+    assert our_reset_steps(args, last_step) == expected and len(expected) >= 3
     if replay_ratio == 128:
-        assert resets[:3] == [30_000, 55_000, 80_000]
+        assert expected[:3] == [30_000, 55_000, 80_000]
 
 
-def test_sr_sac_reset_points_in_a_run_equal_sr_sac_codes():
-    """A real run, scaled down (RR 4, 80 updates = 20 env steps, checks every 10 steps, 30 random
-    steps): its reset steps are those of SR-SAC's loop (without the head start: 60, 90, 120)."""
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=120, learning_starts=30, replay_ratio=4,
+def test_a_reset_interval_below_the_ratio_keeps_sr_sacs_first_reset():
+    """100 updates at RR 128: SR-SAC resets at its first update step, 10000, and every check after;
+    a head start counted during the warm-up would reset at 5000, before any update, and skip 10000."""
+    args = sac_rr.Args(env_id="humanoid-run", replay_ratio=128, reset_interval=100)
+    expected = sr_sac_reset_steps(128, start_training=10_000, last_step=30_000, reset_interval=100)
+    assert our_reset_steps(args, 30_000) == expected == [10_000, 15_000, 20_000, 25_000, 30_000]
+
+
+@pytest.mark.parametrize("env_id, loop", [("cartpole-swingup", "SR-SAC's"), ("Hopper-v5", "REDQ's")])
+def test_sr_sac_reset_points_in_a_run_equal_the_reference_loops(env_id, loop):
+    """Real runs, scaled down (RR 4, 80 updates = 20 env steps, checks every 10 steps, 30 random
+    steps): DMC resets where SR-SAC's loop does (50, 80, 110), MuJoCo where REDQ's loop with
+    SR-SAC's rule does (60, 90, 120)."""
+    out = sac_rr.train(state_args(sac_rr, env_id=env_id, total_timesteps=120, learning_starts=30, replay_ratio=4,
                                   reset_interval=80, reset_check_interval=10))
-    expected = sr_sac_reset_steps(4, start_training=30, last_step=120, reset_interval=80, eval_interval=10)
-    assert out["reset_steps"] == expected == [50, 80, 110]
+    first_update_step = 30 if loop == "SR-SAC's" else 31
+    expected = sr_sac_reset_steps(4, start_training=30, last_step=120, reset_interval=80, eval_interval=10,
+                                  first_update_step=first_update_step)
+    assert out["reset_steps"] == expected == ([50, 80, 110] if loop == "SR-SAC's" else [60, 90, 120])
 
 
 # ------------------------------------------------------------------------------------------

@@ -10,10 +10,12 @@
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
 import importlib.util
+import json
 import math
 import os
 import random
 import signal
+import subprocess
 import sys
 import time
 from contextlib import closing, contextmanager
@@ -868,6 +870,37 @@ PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
+CONFIG_NAME = "config.json"
+
+
+def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
+    """`config.json` in the run directory: every flag, the suite defaults resolved from them, torch's
+    version and the commit; a resume adds the flags that changed (with their old values) to `resumes`."""
+    path = os.path.join(run_dir, CONFIG_NAME)
+    config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
+              "commit": git_commit(), "resumes": []}
+    if resumed_at is not None and os.path.exists(path):
+        with open(path) as f:
+            before = json.load(f)
+        changed = {k: [before["flags"].get(k), v] for k, v in vars(args).items() if before["flags"].get(k) != v}
+        config["resumes"] = before["resumes"] + [{"global_step": resumed_at, "changed": changed,
+                                                  "torch": config["torch"], "commit": config["commit"]}]
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(config, f, indent=1)
+    os.replace(f"{path}.tmp", path)
+
+
+def git_commit() -> Optional[str]:
+    """The commit of the git checkout this script is in (`+uncommitted` when the script differs from it), or None."""
+    here, name = os.path.split(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", name], cwd=here, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return commit.stdout.strip() + ("+uncommitted" if dirty.stdout.strip() else "")
+
+
 class RunLog:
     """TensorBoard scalars (and W&B with --track); on a terminal a progress bar, else (Slurm, nohup,
     --no-progress-bar) CleanRL-style lines: episodes (one per PRINT_INTERVAL_S), evaluations, checkpoints."""
@@ -884,6 +917,7 @@ class RunLog:
                        save_code=True)
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(run_dir, purge_step=None if resumed_at is None else resumed_at + 1)
+        write_config(run_dir, args, resolved, resumed_at)
         if resumed_at is None:  # the hyperparameters with the suite defaults actually used
             table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +

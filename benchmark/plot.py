@@ -11,8 +11,9 @@
     python benchmark/plot.py DIR --reference benchmark/reference/sr_sac_authors_cheetah-run.csv --max-step 40000 --out F
 
 Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
-seed, variant, commit, machine) and either `scalars.csv` or TensorBoard event files (read with
-tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
+seed, variant, commit, machine), `config.json` (written by the script: every flag and the suite
+defaults it resolved; `--label actor_q` tells curves apart by one of them) and either `scalars.csv`
+or TensorBoard event files (read with tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
 vary). A curve is the mean over seeds, each seed drawn as a thin line and the band their range
 (minimum to maximum: with 2-5 seeds a bootstrap "95% interval" of the mean is about that range and
 would promise a coverage it does not have); with `--aggregate iqm` several tasks are pooled into the
@@ -73,7 +74,9 @@ def load_runs(paths: list) -> list:
             info = json.load(f)
         if not info.get("finished", True):
             continue
-        runs.append({**info, "dir": run_dir, "scalars": read_scalars(run_dir)})
+        config_path = os.path.join(run_dir, "config.json")  # written by the scripts: every flag, resolved
+        config = json.load(open(config_path)) if os.path.exists(config_path) else {}
+        runs.append({**info, "dir": run_dir, "config": config, "scalars": read_scalars(run_dir)})
     # curves and table columns in a stable order: by task, method, replay ratio, variant, seed
     return sorted(runs, key=lambda r: (r["env_id"], r["method"], r["replay_ratio"], r.get("variant", ""), r["seed"]))
 
@@ -102,6 +105,16 @@ def up_to(runs: list, max_step: int) -> list:
             for r in runs]
 
 
+FIXED_LABELS = ("method", "replay_ratio", "variant", "all")
+
+
+def setting(run: dict, name: str):
+    """A run's value of a flag from its config.json, resolved (after the suite defaults) where the
+    script resolved it: `actor_q` is `mean`, not `auto`. None for a run without config.json."""
+    config = run.get("config") or {}
+    return config.get("resolved", {}).get(name, config.get("flags", {}).get(name))
+
+
 def label_of(run: dict, by: str) -> str:
     if run.get("reference"):  # a published curve: its method, and its replay ratio where the source gives one
         ratio = run["replay_ratio"]
@@ -112,6 +125,8 @@ def label_of(run: dict, by: str) -> str:
         return f"{run['method']} RR {run['replay_ratio']:g}"
     if by == "variant":
         return f"{run['method']} {run.get('variant') or 'default'}"
+    if by not in FIXED_LABELS:  # a flag of the runs' config.json
+        return f"{run['method']} {by}={setting(run, by)}"
     return f"{run['method']} RR {run['replay_ratio']:g}" + (f" {run['variant']}" if run.get("variant") else "")
 
 
@@ -171,7 +186,11 @@ def provenance(runs: list) -> dict:
             "commits": sorted({r.get("commit", "unknown") for r in runs}),
             "machines": sorted({r.get("machine", "unknown") for r in runs}),
             "seeds": sorted({int(r["seed"]) for r in runs}),
-            "commands": sorted({r.get('first_command', r.get('command', '')) for r in runs})}
+            "commands": sorted({r.get('first_command', r.get('command', '')) for r in runs}),
+            # what the suite defaults resolved to (config.json; runs from before it have none)
+            "resolved": {name: sorted({str(setting(r, name)) for r in runs if r.get("config")})
+                         for name in sorted({k for r in runs for k in (r.get("config") or {}).get("resolved", {})})},
+            "runs_without_config": sum(not r.get("config") for r in runs)}
 
 
 def save(fig, out: str, meta: dict, command: str) -> None:
@@ -345,8 +364,8 @@ def main(argv=None) -> int:
     parser.add_argument("paths", nargs="+", help="run directories, or folders holding them (searched recursively)")
     parser.add_argument("--kind", choices=["curves", "final-vs-rr", "ablation", "sensitivity"], default="curves")
     parser.add_argument("--metric", nargs="+", default=["eval/episodic_return"], help="TensorBoard tags")
-    parser.add_argument("--label", choices=["method", "replay_ratio", "variant", "all"],
-                        help="what tells the curves apart (default: whatever varies)")
+    parser.add_argument("--label", help="what tells the curves apart: method, replay_ratio, variant, all, or a flag "
+                                        "of the runs' config.json, e.g. actor_q (default: whatever varies)")
     parser.add_argument("--methods", nargs="+", help="only these methods")
     parser.add_argument("--aggregate", choices=["none", "iqm"], default="none",
                         help="iqm: pool the tasks (rliable's stratified bootstrap)")
@@ -363,6 +382,9 @@ def main(argv=None) -> int:
         runs = [r for r in runs if r["method"] in args.methods]
     if not runs:
         sys.exit(f"error: no finished runs (a run.json beside scalars.csv or event files) under {', '.join(args.paths)}")
+    if args.label and args.label not in FIXED_LABELS and all(setting(r, args.label) is None for r in runs):
+        sys.exit(f"error: --label must be one of {', '.join(FIXED_LABELS)} or a flag in the runs' config.json "
+                 f"(got {args.label!r}, which no run's config.json has)")
     command = "python benchmark/plot.py " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = provenance(runs)
     if args.reference:

@@ -11,10 +11,12 @@ local executor, a bounded number of runs at a time).
 A grid point is (method, env id, replay ratio, seed, variant). Its run directory is
 `{out}/runs/{method}__{env}__rr{ratio}__s{seed}[__{variant}]` (the scripts' `--run-name`), so a
 sweep started again skips the points that finished and resumes the others from their checkpoints.
-A finished run gets two small files beside its event file: `scalars.csv` (every logged scalar:
-tag, step, value) and `run.json` (the command, the commit, the machine, the wall time of all its
-processes, added each minute while one runs, so a sweep that is killed keeps what its runs took),
-which are all `benchmark/plot.py` needs and all a results folder has to keep.
+A finished run gets two small files beside its event file and the script's own `config.json`
+(every flag, the suite defaults it resolved, torch, the commit, what each resume changed):
+`scalars.csv` (every logged scalar: tag, step, value) and `run.json` (the command, the commit, the
+machine, the wall time of all its processes, added each minute while one runs, so a sweep that is
+killed keeps what its runs took). The three are all `benchmark/plot.py` needs and all a results
+folder keeps (.gitignore leaves out checkpoints and event files).
 
 On Slurm, pre-emption and time limits are handled by submitit's checkpointing: the job forwards
 SIGTERM to the script (which writes a checkpoint at the end of the current env step) and is

@@ -1,5 +1,6 @@
 """Checkpoint and resume, non-finite guards, safe loading: all three scripts."""
 import errno
+import json
 import os
 import random
 import signal
@@ -230,18 +231,23 @@ def test_a_cuda_sized_measurement_generator_is_refused_in_one_line(tmp_path):
         sac_rr.train(tiny_sac(total_timesteps=280, resume=out["checkpoint_path"]))
 
 
-@pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
-def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script, tmp_path, rendering):
-    """A run resumed with --total-timesteps below its checkpoint's step used to build a smaller
-    replay, keep its newest rows, train zero steps and save over the checkpoint: transitions lost
-    for good. It is refused, naming the flag and the step, before anything is written."""
+def short_run(script: str):
+    """(module, args, its output) of a short run of any of the three scripts."""
     if script == "scaleac_pixel":
         module, args = px, pixel_args(total_timesteps=50)
     else:
         module = sac_rr if script == "sac_rr" else sa
         args = module.Args(env_id="InvertedPendulum-v5", total_timesteps=260, learning_starts=200, batch_size=16,
                            hidden_dim=16, eval_interval=0, dormant_interval=0, progress_bar=False, checkpoint_interval=0)
-    out = module.train(args)
+    return module, args, module.train(args)
+
+
+@pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
+def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script, tmp_path, rendering):
+    """A run resumed with --total-timesteps below its checkpoint's step used to build a smaller
+    replay, keep its newest rows, train zero steps and save over the checkpoint: transitions lost
+    for good. It is refused, naming the flag and the step, before anything is written."""
+    module, args, out = short_run(script)
     path = out["checkpoint_path"]
     before, files = open(path, "rb").read(), sorted(os.listdir(out["run_dir"]))
     step = torch.load(path, weights_only=True)["run"]["global_step"]
@@ -252,6 +258,31 @@ def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script
     assert open(path, "rb").read() == before and sorted(os.listdir(out["run_dir"])) == files
     same = module.train(module.Args(**{**vars(shorter), "total_timesteps": step}))  # nothing left to do: allowed
     assert same["buffer"].size == out["buffer"].size
+
+
+@pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
+def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_path, rendering):
+    """config.json: every flag, the suite defaults resolved from them (--actor-q, --network-style,
+    ...), torch's version and the commit, so a results folder says what its runs were; a resume
+    records the flags it changed and their old values."""
+    module, args, out = short_run(script)
+    path = os.path.join(out["run_dir"], "config.json")
+    with open(path) as f:
+        config = json.load(f)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=os.path.dirname(module.__file__), capture_output=True,
+                          text=True).stdout.strip()
+    assert config["script"] == script and config["torch"] == torch.__version__
+    assert config["commit"] is None if not head else config["commit"].split("+")[0] == head
+    assert config["flags"] == json.loads(json.dumps(vars(args))) and config["resumes"] == []
+    assert config["resolved"] == json.loads(json.dumps(out["resolved"])) and config["resolved"]
+    step = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
+    module.train(module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
+    with open(path) as f:
+        resumed = json.load(f)
+    assert resumed["flags"]["total_timesteps"] == step + 10
+    assert resumed["resumes"] == [{"global_step": step, "changed": {"total_timesteps": [args.total_timesteps, step + 10],
+                                                                    "resume": [None, out["run_dir"]]},
+                                   "torch": torch.__version__, "commit": config["commit"]}]
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa, px])

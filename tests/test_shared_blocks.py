@@ -23,7 +23,7 @@ SHARED = {
                               "CheckpointError", "NonFiniteError", "set_rng_states", "restore_run",
                               "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
                               "non_finite_parameters", "check_finite", "CudaGraphed", "canonical_env_id", "parse_args",
-                              "check_flag_rules", "FlagError", "require",
+                              "check_flag_rules", "FlagError", "require", "write_config", "git_commit",
                               "load_optimizer_state"]},
 }
 

@@ -78,6 +78,8 @@ def test_local_sweep_runs_exports_and_skips_what_finished(tmp_path):
         info = json.loads((run_dir / "run.json").read_text())
         assert info["finished"] and info["seed"] == 3 and info["replay_ratio"] == 2.0
         assert len(info["commit"]) >= 40 and "cores" in info["machine"]
+        config = json.loads((run_dir / "config.json").read_text())  # the script's: what ran, resolved
+        assert config["flags"]["seed"] == 3 and config["resolved"]["suite"] == "mujoco"
         rows = (run_dir / "scalars.csv").read_text().splitlines()
         assert rows[0] == "tag,step,value"
         tags = {row.split(",")[0] for row in rows[1:]}
@@ -200,7 +202,7 @@ def test_slurm_without_slurm_is_one_line(tmp_path):
 # ------------------------------------------------------------------------------------------
 # plot.py
 # ------------------------------------------------------------------------------------------
-def fake_run(root, method, env_id, seed, values, ratio=8, variant="", tag="eval/episodic_return"):
+def fake_run(root, method, env_id, seed, values, ratio=8, variant="", tag="eval/episodic_return", config=None):
     name = f"{method}__{env_id}__rr{ratio}__s{seed}" + (f"__{variant}" if variant else "")
     run_dir = root / "runs" / name
     run_dir.mkdir(parents=True)
@@ -209,6 +211,8 @@ def fake_run(root, method, env_id, seed, values, ratio=8, variant="", tag="eval/
     (run_dir / "run.json").write_text(json.dumps({"method": method, "env_id": env_id, "replay_ratio": float(ratio),
                                                   "seed": seed, "variant": variant, "script": "scaleac_state.py",
                                                   "command": "--x", "commit": "abc", "machine": "test", "finished": True}))
+    if config is not None:
+        (run_dir / "config.json").write_text(json.dumps(config))
 
 
 def test_curves_mean_range_table_and_files(tmp_path, capsys):
@@ -232,6 +236,28 @@ def test_curves_mean_range_table_and_files(tmp_path, capsys):
     assert redq_cell.startswith("60 [")
     meta = json.loads((tmp_path / "fig" / "curves.json").read_text())
     assert meta["seeds"] == [1, 2, 3] and meta["commits"] == ["abc"] and "plot_command" in meta
+
+
+def test_curves_are_told_apart_by_a_resolved_flag_of_config_json(tmp_path, capsys):
+    """A results folder says what its runs were (config.json): --label groups by a flag as the
+    script resolved it, and the figure's JSON lists every resolved setting and the runs without one."""
+    for seed in (1, 2):
+        for actor_q, value in (("mean", 100.0), ("min", 40.0)):
+            fake_run(tmp_path / actor_q, "sac", "Hopper-v5", seed, [value, value + seed],
+                     config={"flags": {"actor_q": "auto" if actor_q == "mean" else "min"},
+                             "resolved": {"actor_q": actor_q, "network_style": "redq"}})
+    fake_run(tmp_path / "old", "redq", "Hopper-v5", 1, [1.0, 2.0])  # from before config.json
+    out = tmp_path / "fig"
+    assert plot.main([str(tmp_path / "mean"), str(tmp_path / "min"), "--label", "actor_q", "--out", str(out),
+                      "--table-steps", "10000"]) == 0
+    header = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| task | step |"))
+    assert "sac actor_q=mean" in header and "sac actor_q=min" in header
+    assert plot.main([str(tmp_path), "--out", str(out)]) == 0
+    meta = json.loads((tmp_path / "fig.json").read_text())
+    assert meta["resolved"] == {"actor_q": ["mean", "min"], "network_style": ["redq"]}
+    assert meta["runs_without_config"] == 1
+    with pytest.raises(SystemExit, match="--label must be one of .* 'actor-q'"):
+        plot.main([str(tmp_path), "--label", "actor-q", "--out", str(out)])
 
 
 def test_published_reference_curves_are_drawn_beside_the_runs(tmp_path, capsys):

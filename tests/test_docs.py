@@ -4,6 +4,7 @@ import ast
 import glob
 import importlib
 import inspect
+import json
 import os
 import re
 
@@ -114,3 +115,71 @@ def test_published_numbers_are_the_means_of_the_read_results_files():
             assert (float(low), float(high)) == (min(seeds), max(seeds)), (task, method, step)
             checked += 1
     assert checked >= 7  # every published number of the table
+
+
+# -- docs/results.md: the numbers its prose quotes, recomputed from the committed run data ---------
+RESULTS = os.path.join(ROOT, "benchmark", "results")
+
+
+def runs_of(folder: str) -> list:
+    """(run.json, scalars) of every run in a results folder; scalars {tag: {step: value}} (a repeated
+    step keeps its last row, as plot.py reads it)."""
+    import csv
+
+    out = []
+    for run_dir in sorted(glob.glob(os.path.join(RESULTS, folder, "runs", "*"))):
+        with open(os.path.join(run_dir, "run.json")) as f:
+            info = json.load(f)
+        scalars = {}
+        with open(os.path.join(run_dir, "scalars.csv")) as f:
+            for row in csv.DictReader(f):
+                scalars.setdefault(row["tag"], {})[int(row["step"])] = float(row["value"])
+        out.append((info, scalars))
+    return out
+
+
+def by_seed(folder: str, tag: str, step: int, **match) -> dict:
+    """{seed: value of `tag` at `step`} for the runs whose run.json has the given values."""
+    return {info["seed"]: scalars[tag][step] for info, scalars in runs_of(folder)
+            if all(info[key] == value for key, value in match.items())}
+
+
+def mean(values) -> float:
+    values = list(values)
+    return sum(values) / len(values)
+
+
+def test_results_page_numbers_are_those_of_the_committed_runs():
+    """Each number below is recomputed from `benchmark/results/` and `benchmark/reference/` and must
+    appear in docs/results.md as the page writes it (a page edited without its data, or data rerun
+    without the page, fails here)."""
+    import csv
+
+    with open(os.path.join(ROOT, "docs", "results.md")) as f:
+        page = " ".join(f.read().split())  # line breaks do not matter
+    fig1 = "fig1_cpu_actor_q_mean"
+    dormant_7k = [mean(by_seed(fig1, "dormant/critic", 7000, replay_ratio=k).values()) for k in (1, 4, 16)]
+    dormant_20k = [mean(by_seed(fig1, "dormant/critic", 20000, replay_ratio=k).values()) for k in (1, 4, 16)]
+    k16 = {step: by_seed(fig1, "eval/episodic_return", step, replay_ratio=16) for step in (17500, 20000)}
+    minutes = {k: sorted(info["wall_s"] / 60 for info, _ in runs_of(fig1) if info["replay_ratio"] == k) for k in (1, 4)}
+    resumed = [info["name"] for info, _ in runs_of(fig1) if "--resume" in info["command"]]
+    scaleac = by_seed("redq_scaleac_cheetah_sr_sac_networks", "eval/episodic_return", 15000, method="scaleac")
+    without = by_seed("scaleac_no_sp_no_ras_cheetah_cpu", "eval/episodic_return", 15000, method="scaleac")
+    reference = {}
+    with open(os.path.join(ROOT, "benchmark", "reference", "sr_sac_authors_cheetah-run.csv")) as f:
+        for row in csv.DictReader(f):
+            reference.setdefault((row["method"], int(row["step"])), []).append(float(row["eval/episodic_return"]))
+    assert resumed == ["sac-critic-rr__Hopper-v5__rr16__s3"]  # the only resumed run: the page says so
+    expected = [
+        f"within {max(dormant_7k) - min(dormant_7k):.4f}",
+        "at 20k: " + ", ".join(f"{v:.3f}" for v in dormant_20k),
+        f"climbs to {mean(k16[17500].values()):.0f} at 17.5k and falls to {mean(k16[20000].values()):.0f} at 20k",
+        f"seed 2 {k16[17500][2]:.0f} -> {k16[20000][2]:.0f}",
+        f"{minutes[1][0]:.1f}, {minutes[1][1]:.1f} and {minutes[1][2]:.1f} minutes for K = 1",
+        f"{minutes[4][0]:.0f}-{minutes[4][2]:.1f} for K = 4",
+        "add " + ", ".join(f"{scaleac[s] - without[s]:.1f}" for s in (1, 2)) + f" and {scaleac[3] - without[3]:.1f}",
+        f"195-420 and {min(reference['redq-authors', 50000]):.0f}-{max(reference['redq-authors', 50000]):.0f} at 50k",
+        f"(mean {mean(reference['sr-sac-authors', 50000]):.0f})",
+    ]
+    missing = [text for text in expected if text not in page]
+    assert not missing, f"docs/results.md does not say what its data say: {missing}"

@@ -731,12 +731,14 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     log = FrameRunLog(args, run_dir, resolved, checkpoint)
     checkpoints = Checkpoints(args, run_dir, global_step)
 
-    def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+    def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
-        checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
-            global_step=global_step, num_updates=num_updates, actor_updates=actor_updates, episode=episode,
-            shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
-            needs_reset=True), schedule=schedule_state(schedule), by_frame=log.by_frame_after(global_step))
+        checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
+                          "rng": rng_states(env, measure_rng, device),
+                          "schedule": schedule_state(schedule), "by_frame": log.by_frame_after(global_step),
+                          "run": dict(global_step=global_step, num_updates=num_updates, actor_updates=actor_updates,
+                                      episode=episode, shrink_perturb_steps=shrink_perturb_steps,
+                                      last_eval=last_eval)}, agent)
         log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
 
     with closing(log), stop_signals() as stop:
@@ -806,11 +808,11 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             log.step()
 
             if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
-                save(mid_episode=False)
+                save()
             if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
-                save(mid_episode=not needs_reset)
+                save()
                 raise KeyboardInterrupt(stop[0])
-        save(mid_episode=not needs_reset)  # the end of a run is always kept
+        save()  # the end of a run is always kept
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
         log.finish(global_step, last_eval)
@@ -986,16 +988,14 @@ FLAG_RULES = [  # what each numeric flag must be
 
 
 def check_flag_rules(args, rules: list) -> None:
-    """Each rule: what its flags must be, the test, the flags. None passes where the type allows it
-    (a default resolved later); the choice flags too (tyro checks them on the command line only)."""
-    hints = get_type_hints(type(args))
+    """Each rule: what its flags must be, the test, the flags (None passes: a default resolved later);
+    the choice flags too (tyro checks them on the command line, not in `Args(...)` from Python)."""
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
-               for name, kind in hints.items() if get_origin(kind) is Literal]
+               for name, kind in get_type_hints(type(args)).items() if get_origin(kind) is Literal]
     for allowed, ok, names in choices + rules:
         for name in names:
-            value, optional = getattr(args, name), type(None) in get_args(hints[name])
-            require((value is None and optional) or ok(value), f"--{name.replace('_', '-')}",
-                    allowed + (" or None" if optional else ""), value)
+            value = getattr(args, name)
+            require(value is None or ok(value), f"--{name.replace('_', '-')}", allowed, value)
 
 
 class FlagError(ValueError):
@@ -1152,9 +1152,8 @@ class RunLog:
             table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{key}|{value}|" for key, value in table.items()))
-        self.bar = dict(total=args.total_timesteps, unit="step", dynamic_ncols=True, file=sys.stdout,
-                        disable=None if args.progress_bar else True)  # None: a bar on a terminal only
-        self.progress = tqdm(initial=resumed_at or 0, leave=False, **self.bar)
+        self.progress = tqdm(initial=resumed_at or 0, total=args.total_timesteps, unit="step", dynamic_ncols=True,
+                             file=sys.stdout, disable=None if args.progress_bar else True)  # None: on a terminal only
         self.lines, self.sps_origin = bool(self.progress.disable), None
         self.started, self.last_episode_line = time.time(), -math.inf
         self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
@@ -1181,12 +1180,10 @@ class RunLog:
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """The first learning step in this process starts the SPS clock and a new bar with tqdm's mean
-        rate (smoothing 0): the warm-up's fast random steps would promise too early an end."""
+        """The first learning step in this process starts the SPS clock: the warm-up's random steps are
+        a thousand times faster (the bar's rate is tqdm's moving average, which follows the change)."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
-            self.progress.close()
-            self.progress = tqdm(initial=step - 1, smoothing=0, **self.bar)
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)
@@ -1267,16 +1264,12 @@ def agent_state(agent: VisualScaleAC) -> dict:
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from the checkpoint, implementation flags from this run: a run resumed
-    with --cudagraphs needs capturable Adam (step counts on the device), even from an eager checkpoint."""
+    """Moments and step counts from the checkpoint (torch puts a fused Adam's step counts on its
+    parameters' device), implementation flags from this run: --cudagraphs needs capturable Adam."""
     flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
     optimizer.load_state_dict(state)
     for group, own in zip(optimizer.param_groups, flags):
         group.update(own)
-        for param in group["params"]:
-            step = optimizer.state.get(param, {}).get("step")
-            if torch.is_tensor(step) and (group.get("capturable") or group.get("fused")):
-                optimizer.state[param]["step"] = step.to(device=param.device, dtype=torch.float32)
 
 
 def load_agent_state(agent: VisualScaleAC, state: dict) -> None:
@@ -1346,9 +1339,6 @@ def rng_states(env, measure_rng: torch.Generator, device) -> dict:
 
 def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
     torch.set_rng_state(states["torch"])
-    if states["measure"].numel() != measure_rng.get_state().numel():
-        raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
-                              "CUDA by a version before the CPU generator); resume it on the device it ran on")
     measure_rng.set_state(states["measure"])
     if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded CUDA generator
         torch.cuda.set_rng_state(states["cuda"], device)
@@ -1368,25 +1358,23 @@ def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) 
 
 class Checkpoints:
     """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
-    state pending), and at a stop or the end."""
+    state pending), and at a stop or the end; never written with a non-finite agent."""
 
     def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.args, self.path, self.interval = args, os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
+        self.path, self.interval = os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
         self.next = (global_step // self.interval + 1) * self.interval if self.interval else 0
 
     def due(self, global_step: int, episode_done: bool) -> bool:
         return bool(self.interval) and episode_done and global_step >= self.next
 
-    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
+    def save(self, checkpoint: dict, agent) -> None:
+        step = checkpoint["run"]["global_step"]
         bad = non_finite_parameters(agent.param_groups())
         if bad:  # never written over the last good checkpoint
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {counters['global_step']}; "
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
-        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
-                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
-                         "mid_episode": mid_episode, "run": counters, **extra}, self.path)
-        if self.interval and counters["global_step"] >= self.next:
-            self.next = (counters["global_step"] // self.interval + 1) * self.interval
+        save_checkpoint(checkpoint, self.path)
+        self.next = (step // self.interval + 1) * self.interval if self.interval else 0
 
 
 def save_checkpoint(state: dict, path: str) -> None:
@@ -1535,23 +1523,12 @@ def updates_on_the_heap(device):
             libc.mallopt(M_MMAP_MAX, GLIBC_DEFAULT_MMAP_MAX)
 
 
-# -- Model files (--save-model) ----------------------------------------------------------------
+# -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
 def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
     """The final encoder, actor and critic alone (no buffer, no optimizer): small, for evaluation or video."""
-    save_checkpoint({"format": 1, "script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": act_dim,
+    save_checkpoint({"script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": act_dim,
                      "args": vars(agent.args), "resolved": agent.resolved,
                      **{name: module.state_dict() for name, module in agent.networks().items()}}, path)
-
-
-def load_model(path: str, device="cpu") -> "VisualScaleAC":
-    """A VisualScaleAC holding the networks of a `--save-model` file, for
-    `evaluate(agent, make_env(agent.args, seed, agent.resolved["camera_id"]), agent.args, seed)`."""
-    state = torch.load(path, map_location=device, weights_only=True)
-    agent = VisualScaleAC(tuple(state["obs_shape"]), state["act_dim"], Args(**state["args"]), torch.device(device),
-                          state["resolved"])
-    for name, module in agent.networks().items():
-        module.load_state_dict(state[name])
-    return agent
 
 
 if __name__ == "__main__":

@@ -365,14 +365,10 @@ class ReplayBuffer:
 def dormant_scores(activation: torch.Tensor) -> torch.Tensor:
     """Eq. (5): d_j = E|rho_j(x)| / (1/N_l sum_k E|rho_k(x)|), per neuron of one layer.
 
-    `activation` is [B, H] for one layer, [N, B, H] for an ensemble (each member is its own
-    layer), or [B, C, H, W] for a convolution (a channel is a neuron; batch and positions
-    are averaged). Returns the scores with the neuron axis last ([H], [N, H] or [C]).
+    `activation` is [B, H] for one layer or [N, B, H] for an ensemble (each member is its own
+    layer). Returns the scores with the neuron axis last ([H] or [N, H]).
     """
-    if activation.dim() == 4:  # convolution: average over batch and spatial positions
-        mean_abs = activation.abs().mean(dim=(0, 2, 3))
-    else:
-        mean_abs = activation.abs().mean(dim=-2)
+    mean_abs = activation.abs().mean(dim=-2)
     layer_mean = mean_abs.mean(dim=-1, keepdim=True)
     # a layer whose every neuron is silent has score 0 everywhere: all dormant
     return torch.where(layer_mean > 0, mean_abs / layer_mean.clamp_min(torch.finfo(mean_abs.dtype).tiny), 0.0)
@@ -575,12 +571,13 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
     checkpoints = Checkpoints(args, run_dir, global_step)
 
-    def save(mid_episode: bool) -> None:  # every counter above, with everything else a resume needs
+    def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
-        checkpoints.save(agent, rb, env, measure_rng, mid_episode, dict(
-            global_step=global_step, critic_updates=critic_updates, actor_updates=actor_updates,
-            shrink_perturb_steps=shrink_perturb_steps, last_eval=last_eval, next_checkpoint=checkpoints.next,
-            needs_reset=True))
+        checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
+                          "rng": rng_states(env, measure_rng, device),
+                          "run": dict(global_step=global_step, critic_updates=critic_updates,
+                                      actor_updates=actor_updates, shrink_perturb_steps=shrink_perturb_steps,
+                                      last_eval=last_eval)}, agent)
         log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
 
     with closing(log), stop_signals() as stop, closing(env), closing(eval_env):
@@ -635,11 +632,11 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             log.step()
 
             if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
-                save(mid_episode=False)
+                save()
             if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
-                save(mid_episode=not needs_reset)
+                save()
                 raise KeyboardInterrupt(stop[0])
-        save(mid_episode=not needs_reset)  # the end of a run is always kept
+        save()  # the end of a run is always kept
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_dim, act_dim)
         log.finish(global_step, last_eval)
@@ -782,16 +779,14 @@ FLAG_RULES = [  # what each numeric flag must be
 
 
 def check_flag_rules(args, rules: list) -> None:
-    """Each rule: what its flags must be, the test, the flags. None passes where the type allows it
-    (a default resolved later); the choice flags too (tyro checks them on the command line only)."""
-    hints = get_type_hints(type(args))
+    """Each rule: what its flags must be, the test, the flags (None passes: a default resolved later);
+    the choice flags too (tyro checks them on the command line, not in `Args(...)` from Python)."""
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
-               for name, kind in hints.items() if get_origin(kind) is Literal]
+               for name, kind in get_type_hints(type(args)).items() if get_origin(kind) is Literal]
     for allowed, ok, names in choices + rules:
         for name in names:
-            value, optional = getattr(args, name), type(None) in get_args(hints[name])
-            require((value is None and optional) or ok(value), f"--{name.replace('_', '-')}",
-                    allowed + (" or None" if optional else ""), value)
+            value = getattr(args, name)
+            require(value is None or ok(value), f"--{name.replace('_', '-')}", allowed, value)
 
 
 class FlagError(ValueError):
@@ -946,9 +941,8 @@ class RunLog:
             table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{key}|{value}|" for key, value in table.items()))
-        self.bar = dict(total=args.total_timesteps, unit="step", dynamic_ncols=True, file=sys.stdout,
-                        disable=None if args.progress_bar else True)  # None: a bar on a terminal only
-        self.progress = tqdm(initial=resumed_at or 0, leave=False, **self.bar)
+        self.progress = tqdm(initial=resumed_at or 0, total=args.total_timesteps, unit="step", dynamic_ncols=True,
+                             file=sys.stdout, disable=None if args.progress_bar else True)  # None: on a terminal only
         self.lines, self.sps_origin = bool(self.progress.disable), None
         self.started, self.last_episode_line = time.time(), -math.inf
         self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
@@ -975,12 +969,10 @@ class RunLog:
             self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
 
     def start_clock(self, step: int) -> None:
-        """The first learning step in this process starts the SPS clock and a new bar with tqdm's mean
-        rate (smoothing 0): the warm-up's fast random steps would promise too early an end."""
+        """The first learning step in this process starts the SPS clock: the warm-up's random steps are
+        a thousand times faster (the bar's rate is tqdm's moving average, which follows the change)."""
         if self.sps_origin is None:
             self.sps_origin = (time.time(), step - 1)
-            self.progress.close()
-            self.progress = tqdm(initial=step - 1, smoothing=0, **self.bar)
 
     def sps(self, step: int) -> float:
         since_time, since_step = self.sps_origin or (self.started, 0)
@@ -1052,16 +1044,12 @@ def load_agent_state(agent: ScaleAC, state: dict) -> None:
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from the checkpoint, implementation flags from this run: a run resumed
-    with --cudagraphs needs capturable Adam (step counts on the device), even from an eager checkpoint."""
+    """Moments and step counts from the checkpoint (torch puts a fused Adam's step counts on its
+    parameters' device), implementation flags from this run: --cudagraphs needs capturable Adam."""
     flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
     optimizer.load_state_dict(state)
     for group, own in zip(optimizer.param_groups, flags):
         group.update(own)
-        for param in group["params"]:
-            step = optimizer.state.get(param, {}).get("step")
-            if torch.is_tensor(step) and (group.get("capturable") or group.get("fused")):
-                optimizer.state[param]["step"] = step.to(device=param.device, dtype=torch.float32)
 
 
 BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
@@ -1105,9 +1093,6 @@ def rng_states(env, measure_rng: torch.Generator, device) -> dict:
 
 def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
     torch.set_rng_state(states["torch"])
-    if states["measure"].numel() != measure_rng.get_state().numel():
-        raise CheckpointError("--resume: the checkpoint's measurement generator is not a CPU one (written on "
-                              "CUDA by a version before the CPU generator); resume it on the device it ran on")
     measure_rng.set_state(states["measure"])
     if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded CUDA generator
         torch.cuda.set_rng_state(states["cuda"], device)
@@ -1127,25 +1112,23 @@ def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) 
 
 class Checkpoints:
     """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
-    state pending), and at a stop or the end."""
+    state pending), and at a stop or the end; never written with a non-finite agent."""
 
     def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.args, self.path, self.interval = args, os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
+        self.path, self.interval = os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
         self.next = (global_step // self.interval + 1) * self.interval if self.interval else 0
 
     def due(self, global_step: int, episode_done: bool) -> bool:
         return bool(self.interval) and episode_done and global_step >= self.next
 
-    def save(self, agent, rb, env, measure_rng, mid_episode: bool, counters: dict, **extra) -> None:
+    def save(self, checkpoint: dict, agent) -> None:
+        step = checkpoint["run"]["global_step"]
         bad = non_finite_parameters(agent.param_groups())
         if bad:  # never written over the last good checkpoint
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {counters['global_step']}; "
+            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
-        save_checkpoint({"format": 1, "script": SCRIPT, "args": vars(self.args), "agent": agent_state(agent),
-                         "buffer": buffer_state(rb), "rng": rng_states(env, measure_rng, rb.device),
-                         "mid_episode": mid_episode, "run": counters, **extra}, self.path)
-        if self.interval and counters["global_step"] >= self.next:
-            self.next = (counters["global_step"] // self.interval + 1) * self.interval
+        save_checkpoint(checkpoint, self.path)
+        self.next = (step // self.interval + 1) * self.interval if self.interval else 0
 
 
 def save_checkpoint(state: dict, path: str) -> None:
@@ -1232,15 +1215,12 @@ class CudaGraphed:
     """`fn` eagerly for its first `warmup` calls (on a side stream, as capture requires), then recorded
     once as a CUDA graph and replayed: one launch per update, no host sync inside. Every call is an
     update. The graph reads fixed tensors (replay storage, parameters, optimizer state) that later
-    code changes in place only; when `key()` changes (the pixel replay grew) it warms up and records again."""
+    code changes in place only."""
 
-    def __init__(self, fn, warmup: int = 3, key=lambda: 0):
-        self.fn, self.warmup, self.key = fn, warmup, key
-        self.calls, self.graph, self.out, self.graph_key = 0, None, None, None
+    def __init__(self, fn, warmup: int = 3):
+        self.fn, self.warmup, self.calls, self.graph, self.out = fn, warmup, 0, None, None
 
     def __call__(self) -> dict:
-        if self.graph is not None and self.graph_key != self.key():
-            self.graph, self.out, self.calls = None, None, 0
         self.calls += 1
         if self.calls <= self.warmup:
             stream = torch.cuda.Stream()
@@ -1250,7 +1230,7 @@ class CudaGraphed:
             torch.cuda.current_stream().wait_stream(stream)
             return out
         if self.graph is None:
-            self.graph, self.graph_key = torch.cuda.CUDAGraph(), self.key()
+            self.graph = torch.cuda.CUDAGraph()
             with torch.cuda.graph(self.graph):
                 self.out = self.fn()
         self.graph.replay()
@@ -1270,25 +1250,13 @@ def keep_freed_cpu_memory() -> None:
     libc.mallopt(m_trim_threshold, 2**30)
 
 
-# -- Model files (--save-model) ----------------------------------------------------------------
+# -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
 def save_model(agent, path: str, obs_dim: int, act_dim: int) -> None:
     """The final actor and critics alone (no buffer, no optimizer): small, for evaluation or video."""
-    save_checkpoint({"format": 1, "script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,
+    save_checkpoint({"script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,
                      "hidden_dim": agent.args.hidden_dim, "num_critics": agent.args.num_critics,
                      "env_id": agent.args.env_id, "network_style": agent.actor.style,
                      "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)
-
-
-def load_model(path: str, device="cpu"):
-    """(actor, critics) of a `--save-model` file, ready for `evaluate(actor, make_env(env_id, seed), ...)`."""
-    state = torch.load(path, map_location=device, weights_only=True)
-    style = state.get("network_style", "redq")  # files written before the flag: REDQ's
-    actor = Actor(state["obs_dim"], state["act_dim"], state["hidden_dim"], -np.ones(state["act_dim"]),
-                  np.ones(state["act_dim"]), style)
-    actor.load_state_dict(state["actor"])
-    qf = EnsembleCritic(state["num_critics"], state["obs_dim"], state["act_dim"], state["hidden_dim"], style)
-    qf.load_state_dict(state["qf"])
-    return actor.to(device), qf.to(device)
 
 
 if __name__ == "__main__":

@@ -415,7 +415,7 @@ def checkpoint_fixed_bytes():
     sac = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), sac_rr.Args(), torch.device("cpu"))
     rb = sac_rr.ReplayBuffer(1000, 11, 3, "cpu")
     fill(rb.add, 11, 3, n=1000)
-    sac.update(rb.sample(256))
+    sac.update(rb)
     rows["sac_rr Hopper"] = (serialized_bytes(sac_rr.agent_state(sac)), (2 * 11 + 3 + 2) * 4)
     return rows
 

@@ -36,6 +36,18 @@ def read_scalars(run_dir):
     return {tag: [(e.step, e.value) for e in accumulator.Scalars(tag)] for tag in accumulator.Tags()["scalars"]}
 
 
+def checkpoints_doc_snippet() -> dict:
+    """The functions docs/checkpoints.md defines for loading --save-model files (load_model,
+    load_pixel_model), so that the tests load model files with the documented code."""
+    import re
+
+    with open(os.path.join(ROOT, "docs", "checkpoints.md")) as f:
+        block = next(b for b in re.findall(r"```python\n(.*?)```", f.read(), re.S) if "def load_model" in b)
+    namespace = {}
+    exec(compile(block, "docs/checkpoints.md", "exec"), namespace)
+    return namespace
+
+
 def fill_state_buffer(rb, n, obs_dim, act_dim, seed=0):
     """n random transitions (none terminal) into a state replay buffer of any of the scripts."""
     rng = np.random.default_rng(seed)

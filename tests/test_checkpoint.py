@@ -15,7 +15,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import read_scalars
+from conftest import checkpoints_doc_snippet, read_scalars
 
 COMMON = ["--env-id", "Hopper-v5", "--learning-starts", "200", "--max-episode-steps", "40", "--checkpoint-interval",
           "100", "--hidden-dim", "32", "--batch-size", "32", "--replay-ratio", "4", "--eval-interval", "700",
@@ -218,17 +218,12 @@ def test_resume_refuses_another_script_env_or_flags(tmp_path, script_path):
     assert torch.load(path, weights_only=True)["run"]["global_step"] == 280
 
 
-def test_a_cuda_sized_measurement_generator_is_refused_in_one_line(tmp_path):
-    """Across devices: the measurement generator is a CPU one (portable); a checkpoint holding a
-    CUDA generator's state (16 bytes, as one written on CUDA before the change would) is refused
-    with one message, not a traceback. No CUDA state is saved from a CPU run."""
+def test_the_measurement_generator_is_a_cpu_one(tmp_path):
+    """Across devices: the measurement generator's state is a CPU generator's (portable), and a CPU
+    run saves no CUDA state."""
     out = sac_rr.train(tiny_sac())
     state = torch.load(out["checkpoint_path"], weights_only=True)
     assert state["rng"]["measure"].numel() == torch.Generator().get_state().numel() and "cuda" not in state["rng"]
-    state["rng"]["measure"] = torch.zeros(16, dtype=torch.uint8)
-    torch.save(state, out["checkpoint_path"])
-    with pytest.raises(sac_rr.CheckpointError, match="measurement generator is not a CPU one"):
-        sac_rr.train(tiny_sac(total_timesteps=280, resume=out["checkpoint_path"]))
 
 
 def short_run(script: str):
@@ -400,13 +395,25 @@ def test_save_model_is_small_and_loads_for_evaluation(tmp_path):
                            save_model=True, exp_name="saved"))
     model_path = os.path.join(out["run_dir"], "saved.model")
     assert os.path.getsize(model_path) < os.path.getsize(out["checkpoint_path"])
-    actor, qf = sa.load_model(model_path)
+    load_model = checkpoints_doc_snippet()["load_model"]  # the documented loader
+    actor, qf = load_model(sa, model_path)
     for p, q in zip(actor.parameters(), out["agent"].actor.parameters()):
         assert torch.equal(p, q)
     returns = sa.evaluate(actor, sa.make_env("Hopper-v5", 0), 1, seed=0)
     assert np.isfinite(returns[0])
-    actor2, _ = sac_rr.load_model(os.path.join(sac_rr.train(tiny_sac(save_model=True, exp_name="m"))["run_dir"], "m.model"))
+    actor2, _ = load_model(sac_rr, os.path.join(sac_rr.train(tiny_sac(save_model=True, exp_name="m"))["run_dir"],
+                                                "m.model"))
     assert np.isfinite(sac_rr.evaluate(actor2, sac_rr.make_env("Hopper-v5", 0), 1, seed=0)[0])
+
+
+def test_a_pixel_model_file_loads_with_the_documented_code(tmp_path, rendering):
+    out = px.train(pixel_args(total_timesteps=40, save_model=True, exp_name="saved"))
+    agent = checkpoints_doc_snippet()["load_pixel_model"](os.path.join(out["run_dir"], "saved.model"))
+    for name, network in agent.networks().items():
+        for p, q in zip(network.parameters(), out["agent"].networks()[name].parameters()):
+            assert torch.equal(p, q), name
+    args = px.Args(**{**vars(agent.args), "eval_episodes": 1})
+    assert np.isfinite(px.evaluate(agent, px.make_env(args, 0, agent.resolved["camera_id"]), args, seed=0)[0])
 
 
 def test_checkpoint_size_per_transition(tmp_path):

@@ -131,7 +131,7 @@ def test_short_cudagraphs_runs(tmp_path):
                   eval_interval=300, dormant_interval=300, progress_bar=False, log_interval=100, cudagraphs=True)
     out = sac_rr.train(sac_rr.Args(replay_ratio=2, **common), run_dir=str(tmp_path / "sac"))
     assert out["num_updates"] == 2 * 300
-    assert_trained(out["agent"], out["agent"].initial_state)
+    assert_trained(out["agent"], out["agent"].initial_params)
     out = sa.train(sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
     assert out["critic_updates"] == 4 * 300
     assert_trained(out["agent"], out["agent"].initial_params)

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, read_scalars
+from conftest import checkpoints_doc_snippet, fill_pixel_buffer, read_scalars
 
 SCRIPTS = {"sac_rr": sac_rr, "scaleac_state": sa, "scaleac_pixel": px}
 
@@ -88,7 +88,7 @@ def test_sac_measurements_at_a_reset_step_see_the_agent_before_the_reset():
     # the reset did happen: every parameter is back at its initial value, unlike the other run's
     agent = with_reset["agent"]
     for name, params in agent.param_groups().items():
-        for p, p0 in zip(params, agent.initial_state[name]):
+        for p, p0 in zip(params, agent.initial_params[name]):
             assert torch.equal(p, p0), name
     assert not torch.equal(without["agent"].qf.fc1.weight, agent.qf.fc1.weight)
     for tag in ["dormant/critic_before_reset", "dormant/critic_after_reset", "dormant/actor_after_reset"]:
@@ -324,7 +324,8 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
     out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=110, learning_starts=100,
                                   save_model=True))
     assert out["agent"].actor.style == "sr-sac" and out["resolved"]["network_style"] == "sr-sac"
-    actor, _ = module.load_model(os.path.join(out["run_dir"], f"{out['agent'].args.exp_name}.model"))
+    load_model = checkpoints_doc_snippet()["load_model"]
+    actor, _ = load_model(module, os.path.join(out["run_dir"], f"{out['agent'].args.exp_name}.model"))
     assert actor.style == "sr-sac"
     assert module.train(state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.style == "redq"
 
@@ -530,7 +531,7 @@ def test_sac_reset_in_a_run_happens_only_at_its_steps(monkeypatch):
         for name in after[step]:
             same = all(torch.equal(x, y) for x, y in zip(after[step][name], before_next[step][name]))
             if step in out["reset_steps"]:
-                assert all(torch.equal(y, y0) for y, y0 in zip(before_next[step][name], agent.initial_state[name]))
+                assert all(torch.equal(y, y0) for y, y0 in zip(before_next[step][name], agent.initial_params[name]))
             else:
                 assert same, (step, name)
 
@@ -954,7 +955,7 @@ def test_sac_after_reset_dormant_is_a_fresh_agents_on_the_same_sample(monkeypatc
     (before_params, data, before), (after_params, data_after, after) = calls
     assert all(torch.equal(data[k], data_after[k]) for k in data)  # one sample for both
     fresh = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), out["agent"].args, torch.device("cpu"))
-    load_params(fresh, {name: out["agent"].initial_state[name] for name in ("actor", "qf")})
+    load_params(fresh, {name: out["agent"].initial_params[name] for name in ("actor", "qf")})
     monkeypatch.undo()
     assert after == fresh.dormant(data, 0.01)
     load_params(fresh, before_params)

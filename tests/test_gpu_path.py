@@ -53,11 +53,11 @@ def fake_cuda(monkeypatch):
     return log, fn
 
 
-@pytest.mark.parametrize("module", MODULES)
-def test_graph_is_dropped_and_warmed_up_again_when_its_inputs_change(module, fake_cuda):
+def test_graph_is_dropped_and_warmed_up_again_when_its_inputs_change(fake_cuda):
+    """The pixel replay grows (on CPU only, but the path is the same): its graph records again."""
     log, fn = fake_cuda
     version = [0]
-    step = module.CudaGraphed(fn, warmup=2, key=lambda: version[0])
+    step = px.CudaGraphed(fn, warmup=2, key=lambda: version[0])
     for _ in range(4):
         step()
     assert log == ["eager", "eager", "capture", "replay", "replay"]
@@ -70,6 +70,15 @@ def test_graph_is_dropped_and_warmed_up_again_when_its_inputs_change(module, fak
     log.clear()
     step()
     assert log == ["replay"]
+
+
+@pytest.mark.parametrize("module", MODULES)
+def test_graph_is_recorded_once_after_its_warmup(module, fake_cuda):
+    log, fn = fake_cuda
+    step = module.CudaGraphed(fn, warmup=2)
+    for _ in range(5):
+        step()
+    assert log == ["eager", "eager", "capture", "replay", "replay", "replay"]
 
 
 def checkpointed_agent(module):

@@ -93,14 +93,6 @@ def test_dormant_ensemble_members_are_separate_layers():
     assert sac_rr.dormant_ratios([h1], 0.01)[0] == pytest.approx(5 / 20, abs=1 / 20)
 
 
-def test_dormant_convolution_channel_is_one_neuron():
-    activation = torch.ones(8, 4, 5, 5)
-    activation[:, 2] = 0.0
-    scores = sac_rr.dormant_scores(activation)
-    assert scores.shape == (4,) and scores[2] == 0
-    assert sac_rr.dormant_ratios([activation], 0.01)[0] == pytest.approx(0.25)
-
-
 # ------------------------------------------------------------------------------------------
 # SR-SAC reset
 # ------------------------------------------------------------------------------------------
@@ -120,7 +112,7 @@ def test_reset_restores_initial_parameters_and_optimizer_state():
     rb = filled_buffer()
     buffer_before = {k: v[: rb.size].clone() for k, v in vars(rb).items() if torch.is_tensor(v) and v.dim() > 0}
     for _ in range(5):
-        agent.update(rb.sample(32))
+        agent.update(rb)
     assert not torch.equal(agent.qf.fc1.weight, initial["qf"][0])
     assert not torch.equal(agent.qf_target.fc1.weight, initial["qf_target"][0])
     assert agent.log_alpha.item() != initial["log_alpha"][0].item()
@@ -136,16 +128,14 @@ def test_reset_restores_initial_parameters_and_optimizer_state():
     for k, v in buffer_before.items():
         assert torch.equal(getattr(rb, k)[: rb.size], v)
     # after a reset the agent learns exactly as a freshly built one would
-    torch.manual_seed(1)
-    data = rb.sample(32)
     fresh = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
     for name, params in fresh.param_groups().items():
         for p, p0 in zip(params, initial[name]):
             p.data.copy_(p0)
     torch.manual_seed(2)
-    agent.update(data)
+    agent.update(rb)
     torch.manual_seed(2)
-    fresh.update(data)
+    fresh.update(rb)  # the same minibatch and noise
     for a, b in zip(agent.param_groups()["qf"], fresh.param_groups()["qf"]):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
@@ -321,10 +311,10 @@ def test_sac_learns_inverted_pendulum():
     assert out["last_eval"] >= 500.0
 
 
-def test_progress_bar_estimates_the_time_left_from_the_learning_steps(tmp_path, monkeypatch):
-    """The warm-up's random steps are a thousand times faster than learning steps: at the first
-    learning step the bar is replaced by one that starts counting there, with tqdm's mean rate
-    (smoothing 0), so its estimate of the time left comes from learning steps only."""
+def test_one_bar_for_the_run_and_sps_from_the_first_learning_step(tmp_path, monkeypatch):
+    """The warm-up's random steps are a thousand times faster than learning steps: the SPS clock
+    starts at the first learning step in this process, so they do not inflate it; the bar stays one
+    (tqdm's moving-average rate follows the change)."""
     import io
 
     class Terminal(io.StringIO):
@@ -332,21 +322,20 @@ def test_progress_bar_estimates_the_time_left_from_the_learning_steps(tmp_path, 
             return True
 
     monkeypatch.setattr(sys, "stdout", Terminal())
-    args = tiny_args(total_timesteps=2000, progress_bar=True)
-    log = sac_rr.RunLog(args, str(tmp_path), {}, resumed_at=None)
-    assert not log.progress.disable and not log.lines
-    warmup = log.progress
-    for _ in range(1000):
+    clock = [100.0]
+    monkeypatch.setattr(sac_rr.time, "time", lambda: clock[0])
+    log = sac_rr.RunLog(tiny_args(total_timesteps=2000, progress_bar=True), str(tmp_path), {}, resumed_at=None)
+    bar = log.progress
+    assert not bar.disable and not log.lines
+    for _ in range(1000):  # the warm-up, within a second
         log.step()
-    log.start_clock(1001)
-    assert log.progress is not warmup and warmup.disable  # the warm-up's bar is closed
-    for _ in range(10):
+    clock[0] += 1.0
+    for step in range(1001, 1011):  # ten learning steps of 2 s each
+        log.start_clock(step)
+        clock[0] += 2.0
         log.step()
-    log.start_clock(1011)  # later learning steps keep the bar
-    state = log.progress.format_dict
-    assert (state["initial"], state["n"], state["total"]) == (1000, 1010, 2000) and log.progress.smoothing == 0
-    log.progress.close()
-    log.writer.close()
+    assert log.sps(1010) == 0.5 and log.progress is bar and bar.n == 1010
+    log.close()
 
 
 def test_episode_lines_are_rate_limited_without_a_terminal(tmp_path, capsys, monkeypatch):

@@ -512,3 +512,11 @@ def test_logged_dormant_ratios_are_those_of_encoder_critic_and_actor_on_obs():
         assert out[f"dormant/{name}"] == total, name
         assert [out[f"dormant/{name}_layer{i + 1}"] for i in range(len(layers))] == per_layer, name
     assert out["dormant/critic"] != out["dormant/actor"]
+
+
+def test_dormant_convolution_channel_is_one_neuron():
+    activation = torch.ones(8, 4, 5, 5)
+    activation[:, 2] = 0.0
+    scores = px.dormant_scores(activation)
+    assert scores.shape == (4,) and scores[2] == 0
+    assert px.dormant_ratios([activation], 0.01)[0] == pytest.approx(0.25)

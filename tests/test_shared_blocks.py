@@ -14,15 +14,16 @@ ALL = STATE + ("scaleac_pixel.py",)
 SHARED = {
     # the algorithm part: networks, replay, the dormant metric, evaluation
     **{name: STATE for name in ["init_layer_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
-                                "evaluate"]},
-    **{name: ALL for name in ["uniform_indices", "dormant_scores", "dormant_ratios"]},
+                                "evaluate", "dormant_scores"]},
+    **{name: ALL for name in ["uniform_indices", "dormant_ratios"]},
     # the appendix
     **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id",
-                                "buffer_state", "load_buffer_state", "keep_freed_cpu_memory", "resolve_target_entropy"]},
+                                "buffer_state", "load_buffer_state", "keep_freed_cpu_memory", "resolve_target_entropy",
+                                "CudaGraphed"]},
     **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "RunLog", "rng_states",
                               "CheckpointError", "NonFiniteError", "set_rng_states", "restore_run",
                               "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
-                              "non_finite_parameters", "check_finite", "CudaGraphed", "canonical_env_id", "parse_args",
+                              "non_finite_parameters", "check_finite", "canonical_env_id", "parse_args",
                               "check_flag_rules", "FlagError", "require", "write_config", "git_commit",
                               "load_optimizer_state"]},
 }

@@ -973,7 +973,7 @@ def parse_args(argv: list) -> Args:
 
 
 FLAG_RULES = [  # what each numeric flag must be
-    ("an integer >= 1", lambda v: v >= 1, ["frame_stack", "action_repeat", "num_critics", "shrink_perturb_interval",
+    ("an integer >= 1", lambda v: v >= 1, ["frame_stack", "action_repeat", "shrink_perturb_interval",
                                            "policy_update_interval", "n_step", "adaptive_rr_check_episodes",
                                            "total_timesteps", "batch_size", "feature_dim", "hidden_dim",
                                            "eval_episodes", "log_interval", "max_episode_steps"]),

@@ -765,7 +765,7 @@ def parse_args(argv: list) -> Args:
 
 
 FLAG_RULES = [  # what each numeric flag must be
-    ("an integer >= 1", lambda v: v >= 1, ["num_critics", "replay_ratio", "policy_update_interval",
+    ("an integer >= 1", lambda v: v >= 1, ["replay_ratio", "policy_update_interval",
                                            "shrink_perturb_interval", "total_timesteps", "batch_size", "buffer_size",
                                            "hidden_dim", "eval_episodes", "log_interval", "max_episode_steps"]),
     ("an integer >= 0", lambda v: v >= 0, ["learning_starts", "eval_interval", "dormant_interval",
@@ -1062,17 +1062,11 @@ def buffer_state(rb: ReplayBuffer) -> dict:
 
 
 def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
-    size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in BUFFER_FIELDS}
-    if state["capacity"] != rb.capacity:  # another capacity (a longer run): the newest, oldest first
-        order = torch.arange(size)
-        if size == state["capacity"]:  # the ring had wrapped: its oldest transition sits at ptr
-            order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])
-        data = {k: v[order[-rb.capacity:]] for k, v in data.items()}
-        size = min(size, rb.capacity)
-        ptr = size % rb.capacity
+    """The checkpoint's rows, where they were. A longer run has a larger capacity (never a smaller
+    one than the rows: check_resume_flags); a ring wraps only at --buffer-size, which a resume keeps."""
     for k in BUFFER_FIELDS:
-        getattr(rb, k)[:size] = data[k]
-    rb.ptr, rb.size = ptr, size
+        getattr(rb, k)[: state["size"]] = state[k]
+    rb.ptr, rb.size = (state["ptr"] if state["capacity"] == rb.capacity else state["size"] % rb.capacity), state["size"]
     rb.size_tensor.fill_(rb.size)
 
 

@@ -193,9 +193,9 @@ def differences(reference: dict, current: dict) -> list:
     ref, cur = reference["scalars"], current["scalars"]
     tags = sorted(tag for tag in set(ref) | set(cur) if ref.get(tag) != cur.get(tag))
     if tags:
-        found.append("logged scalars: " + ", ".join(tag + ("" if tag in ref and tag in cur else
-                                                           " (only in the " + ("checkout" if tag in cur else "reference")
-                                                           + ")") for tag in tags))
+        only = {tag: "checkout" if tag in cur else "reference" for tag in tags if (tag in ref) != (tag in cur)}
+        found.append("logged scalars: " + ", ".join(tag + (f" (only in the {only[tag]})" if tag in only else "")
+                                                    for tag in tags))
     ref, cur = reference["counters"], current["counters"]
     keys = sorted(key for key in set(ref) & set(cur) if ref[key] != cur[key])
     if keys:

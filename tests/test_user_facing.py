@@ -30,7 +30,7 @@ def cases():
         yield name, dict(policy_lr=-1e-4), "--policy-lr"
         yield name, dict(alpha_lr=0.0), "--alpha-lr"
         yield name, dict(total_timesteps=3000, learning_starts=None), "--learning-starts"  # the suite default, 5000
-    yield "scaleac_state", dict(num_critics=0, num_min_critics=0), "--num-critics"
+    yield "scaleac_state", dict(num_critics=0, num_min_critics=0), "--num-min-critics"  # 1 <= M <= N: N >= 1
     # choice flags set from Python (tyro checks them on the CLI only); these fell back to a default silently
     yield "sac_rr", dict(network_style="sr_sac"), "--network-style"
     yield "scaleac_state", dict(network_style="jaxrl"), "--network-style"

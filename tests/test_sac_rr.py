@@ -302,11 +302,13 @@ def test_smoke_dmc_with_video(tmp_path, monkeypatch, rendering):
 
 @pytest.mark.slow
 def test_sac_learns_inverted_pendulum():
-    """Fixed seed: SAC at replay ratio 4 balances the pendulum for the whole episode (1000) by 4000
-    env steps; random play scores about 25. Hidden width 128, not 256: a quarter of the FLOPs, and it
-    still learns (at 64 it reaches only ~110 by then)."""
-    args = sac_rr.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=4000, learning_starts=1000, replay_ratio=4,
-                       hidden_dim=128, eval_interval=4000, eval_episodes=5, dormant_interval=0, progress_bar=False)
+    """SAC at replay ratio 4 balances the pendulum for the whole episode (1000) by 6000 env steps;
+    random play scores about 25. A check that learning works, with margin: `python
+    benchmark/learning_margin.py sac_rr` over seeds 1-5 (AVX2 CPU, 1 and 2 torch threads alike)
+    evaluated every 1000 steps: 16-169 up to 4000 (62-169 at 4000, the length this test had), 1000
+    for every seed at 5000 and 6000. Hidden width 128: a quarter of the FLOPs of 256."""
+    args = sac_rr.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=6000, learning_starts=1000, replay_ratio=4,
+                       hidden_dim=128, eval_interval=6000, eval_episodes=5, dormant_interval=0, progress_bar=False)
     out = sac_rr.train(args)
     assert out["last_eval"] >= 500.0
 

@@ -374,13 +374,15 @@ def test_smoke_redq_preset():
 
 @pytest.mark.slow
 def test_scaleac_learns_inverted_pendulum():
-    """Fixed seed: ScaleAC (S&P, RAS and the REDQ ensemble all on) balances the pendulum for the whole
-    episode (1000) by 4000 env steps; random play scores about 25. T_theta = 1 instead of MuJoCo's 20,
-    so that the actor gets enough updates within a CI-sized budget; N = 5 critics, not 10: half the
-    FLOPs, and it still learns (at replay ratio 4 it reaches only ~70 by then)."""
-    args = sa.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=4000, learning_starts=1000, replay_ratio=8,
-                   num_critics=5, hidden_dim=64, policy_update_interval=1, eval_interval=4000, eval_episodes=5,
+    """ScaleAC (S&P, RAS and the REDQ ensemble all on) balances the pendulum for the whole episode
+    (1000) by 5000 env steps; random play scores about 25. A check that learning works, with margin:
+    `python benchmark/learning_margin.py scaleac_state` over seeds 1-5 (AVX2 CPU, 1 and 2 torch threads
+    alike) evaluated every 1000 steps: 15-143 up to 3000, 941-1000 at 4000 (the length this test had),
+    1000 for every seed at 5000. T_theta = 1 instead of MuJoCo's 20, so that the actor gets enough
+    updates within a CI-sized budget; N = 5 critics of width 64, not 10 of 256."""
+    args = sa.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=5000, learning_starts=1000, replay_ratio=8,
+                   num_critics=5, hidden_dim=64, policy_update_interval=1, eval_interval=5000, eval_episodes=5,
                    dormant_interval=0, progress_bar=False)
     out = sa.train(args)
-    assert out["shrink_perturb_steps"] == [2000, 4000]
+    assert out["shrink_perturb_steps"] == [2000, 4000]  # the last one followed by 1000 learning steps
     assert out["last_eval"] >= 500.0

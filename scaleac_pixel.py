@@ -74,7 +74,7 @@ class Args:
     actor_q: Literal["mean", "min"] = "mean"
     """the critic heads in the actor's objective: their mean (Eq. (15), ScaleAC) or their min (DrQ-v2's twin Q)"""
     augmentation: bool = True
-    """random shift (+-4 pixels, bilinear) of obs and next obs in every minibatch (Line 7)"""
+    """random shift (+-4 whole pixels, DrQ-v2's) of obs and next obs in every minibatch (Line 7)"""
     shrink_perturb: bool = True
     """periodic Shrink & Perturb of encoder, actor and critic towards their initial parameters (Lines 18-19)"""
     shrink_perturb_interval: int = 2000
@@ -284,7 +284,8 @@ class Critic(nn.Module):
 
 
 class Actor(nn.Module):
-    """Deterministic policy mu_theta(s) = tanh(MLP(trunk(h))), with clipped Gaussian exploration."""
+    """Deterministic policy mu_theta(s) = tanh(MLP(trunk(h))); acting adds Gaussian noise, unclipped
+    (DrQ-v2 clips the noise of the target policy and of the actor update only)."""
 
     def __init__(self, repr_dim, act_dim, feature_dim, hidden_dim):
         super().__init__()
@@ -322,12 +323,13 @@ def std_schedule(step: int, duration: int, initial: float = 1.0, final: float = 
 
 
 # ---------------------------------------------------------------------------------------------
-# Random shift with bilinear interpolation (Section 3.4; DrQ-v2)
+# Random shift (Section 3.4; DrQ-v2): "bilinear interpolation" at whole-pixel offsets
 # ---------------------------------------------------------------------------------------------
 def random_shift(images: torch.Tensor, pad: int = 4, shifts: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Replicate-pad by `pad`, then resample an 84x84 window at an integer offset in [0, 2 pad]
-    per sample and axis with bilinear interpolation (grid_sample, align_corners=False): the
-    image shifted by up to +-pad pixels. `shifts` [B, 2] (x, y) fixes the offsets (tests)."""
+    per sample and axis with grid_sample's bilinear mode (align_corners=False), as DrQ-v2's code: the
+    offsets are whole pixels, so every sample lands on a pixel centre and nothing is interpolated.
+    `shifts` [B, 2] (x, y) fixes the offsets (tests)."""
     n, _, h, w = images.shape
     padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
     # sampling grid of the unshifted window, in the padded image's normalised coordinates

@@ -106,7 +106,8 @@ class NumpyBuffer:
 
 
 class PlainREDQ:
-    """REDQ's update as its official code writes it: lists of modules and optimizers."""
+    """REDQ's update written as its official code is: lists of modules and optimizers, one loop per
+    critic; in our order (the critics step before the actor's loss), not REDQ's (docs/scaleac_state.md)."""
 
     def __init__(self, obs_dim, act_dim, num_critics=10, num_min=2, hidden=256, gamma=0.99, rho=0.995, lr=3e-4,
                  target_entropy=-1.0, min_policy=False):

@@ -60,7 +60,8 @@ def test_python_examples_call_what_the_scripts_define(path, block):
     keywords its signature has."""
     tree = ast.parse(block)
     modules = {alias.asname or alias.name: importlib.import_module(alias.name)
-               for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+               for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names
+               if alias.name + ".py" in PAGES.values()}  # the scripts', not torch's
     for node in ast.walk(tree):
         if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and \
                 isinstance(node.func.value, ast.Name) and node.func.value.id in modules:
@@ -68,7 +69,7 @@ def test_python_examples_call_what_the_scripts_define(path, block):
             assert hasattr(module, node.func.attr), f"{path}: {module.__name__}.{node.func.attr} does not exist"
             parameters = inspect.signature(getattr(module, node.func.attr)).parameters
             for keyword in node.keywords:
-                assert keyword.arg in parameters, f"{path}: {node.func.attr}() has no argument {keyword.arg!r}"
+                assert keyword.arg is None or keyword.arg in parameters, f"{path}: {node.func.attr}() has no argument {keyword.arg!r}"
 
 
 @pytest.mark.parametrize("path", DOCS)
@@ -183,3 +184,73 @@ def test_results_page_numbers_are_those_of_the_committed_runs():
     ]
     missing = [text for text in expected if text not in page]
     assert not missing, f"docs/results.md does not say what its data say: {missing}"
+
+
+# -- code names the docs cite exist in the scripts ------------------------------------------------
+def script_names(script: str) -> dict:
+    """{top-level name: set of its members} of a script: functions, classes (their methods, fields and
+    `self.x` attributes) and module constants."""
+    with open(os.path.join(ROOT, script)) as f:
+        tree = ast.parse(f.read())
+    names = {}
+    for node in tree.body:
+        if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+            members = set()
+            for sub in ast.walk(node) if isinstance(node, ast.ClassDef) else []:
+                if isinstance(sub, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    members.add(sub.name)
+                elif isinstance(sub, ast.AnnAssign) and isinstance(sub.target, ast.Name):
+                    members.add(sub.target.id)
+                elif isinstance(sub, ast.Attribute) and isinstance(sub.value, ast.Name) and sub.value.id == "self":
+                    members.add(sub.attr)
+            names[node.name] = members
+        elif isinstance(node, ast.Assign):
+            names.update({t.id: set() for t in node.targets if isinstance(t, ast.Name)})
+    return names
+
+
+def missing_code_names(text: str, names: dict) -> list:
+    """The names `text` cites that the script lacks: every plain or dotted name in the code column of
+    its code map (`| what | code |` tables), and every `Class.member` of one of the script's classes."""
+    cited = set()
+    for line in text.splitlines():
+        if line.startswith("| ") and not line.startswith("|---"):
+            cited |= {s for s in re.findall(r"`([^`\n]+)`", line.split("|")[-2]) if re.fullmatch(r"[A-Za-z_]\w*(\.\w+)*", s)}
+    cited |= {s for s in re.findall(r"`([A-Z]\w*\.\w+)`", text) if s.split(".")[0] in names}
+    every_member = set().union(*names.values())
+    missing = []
+    for name in sorted(cited):
+        head, *rest = name.split(".")
+        if name.endswith((".py", ".md", ".json")) or head in ("torch", "np", "F", "nn"):
+            continue
+        if head in names:
+            ok = not rest or rest[0] in names[head]
+        else:  # `agent.logged`, `initial_params`: a member of one of the script's classes
+            ok = (rest[-1] if rest else head) in every_member
+        if not ok:
+            missing.append(name)
+    return missing
+
+
+CODE_MAP_TABLE = re.compile(r"^\| (what|Algorithm \d) \| code", re.M)
+
+
+@pytest.mark.parametrize("page", list(PAGES))
+def test_every_code_name_a_page_cites_exists_in_its_script(page):
+    with open(os.path.join(ROOT, "docs", page)) as f:
+        text = f.read()
+    assert CODE_MAP_TABLE.search(text), "the page has no code map: the check would be empty"
+    start = CODE_MAP_TABLE.search(text).start()
+    code_map = text[start:text.index("\n\n", start)]
+    prose = text.replace(code_map, "")
+    names = script_names(PAGES[page])
+    missing = missing_code_names(code_map, names) + [n for n in missing_code_names(prose, names)
+                                                     if re.fullmatch(r"[A-Z]\w*\.\w+", n)]
+    assert not missing, f"docs/{page} cites code names {PAGES[page]} does not have: {missing}"
+
+
+def test_the_code_name_check_catches_a_name_that_does_not_exist():
+    names = script_names("sac_rr.py")
+    table = "| what | code |\n|---|---|\n| bad input | `check_env_id`, `fractional_replay_ratio`, `SAC.reset` |\n"
+    assert missing_code_names(table, names) == ["fractional_replay_ratio"]
+    assert missing_code_names("`SAC.no_such_method` and `ReplayBuffer.sample`", names) == ["SAC.no_such_method"]

@@ -1,7 +1,8 @@
 """The infrastructure the scripts share is the same text in each (CleanRL keeps its copies in sync by
 hand; here this test does). A definition listed here must be identical, decorators and docstring
 included, in every script named beside it; `diff sac_rr.py scaleac_state.py` then shows what
-ScaleAC adds to SAC and little else."""
+ScaleAC adds to SAC, with the renames that come with it (SAC's two critics and their flags against
+REDQ's ensemble of N), and no infrastructure."""
 import ast
 import os
 

@@ -254,3 +254,17 @@ def test_the_code_name_check_catches_a_name_that_does_not_exist():
     table = "| what | code |\n|---|---|\n| bad input | `check_env_id`, `fractional_replay_ratio`, `SAC.reset` |\n"
     assert missing_code_names(table, names) == ["fractional_replay_ratio"]
     assert missing_code_names("`SAC.no_such_method` and `ReplayBuffer.sample`", names) == ["SAC.no_such_method"]
+
+
+def test_every_class_member_the_teaching_pages_cite_exists():
+    """docs/learn.md and the README walk through the code by name: each `Class.member` of one of the
+    scripts' classes that they cite exists."""
+    names = {}
+    for script in PAGES.values():
+        for name, members in script_names(script).items():
+            names.setdefault(name, set()).update(members)
+    for path in (os.path.join(ROOT, "docs", "learn.md"), os.path.join(ROOT, "README.md")):
+        with open(path) as f:
+            text = f.read()
+        missing = [n for n in missing_code_names(text, names) if re.fullmatch(r"[A-Z]\w*\.\w+", n)]
+        assert not missing, f"{os.path.relpath(path, ROOT)} cites code names no script has: {missing}"

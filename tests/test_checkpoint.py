@@ -93,11 +93,13 @@ def kill_past_the_first_event(proc, run_glob, cwd, counter: str, timeout_s: floa
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(SIGKILL_CASES))
-def test_sigkill_past_an_event_and_resume_is_bit_identical(tmp_path, script_path, case, rendering):
+def test_sigkill_past_an_event_and_resume_is_bit_identical(tmp_path, script_path, case, request):
     """SIGKILL at a checkpoint that holds a reset (SR-SAC) or an S&P event, on MuJoCo and DMC state
     and on pixels; the resumed run ends bit-identical to the run left alone: parameters, optimizer
-    state, replay contents, counters and every logged scalar."""
+    state, replay contents, counters and every logged scalar. Only the pixel case renders."""
     name, flags, counter = SIGKILL_CASES[case]
+    if name == "scaleac_pixel.py":
+        request.getfixturevalue("rendering")
     script = script_path(name)
     full = start(script, [*flags, "--exp-name", "full"], tmp_path)
     assert full.wait(timeout=600) == 0, full.stderr.read()

@@ -11,6 +11,7 @@ the GPU's minutes), the CUDA-only parts skipped.
   (CUDA: allocated bytes; CPU: the bytes the tensors take);
 - resume across devices: a CPU checkpoint continued on CUDA and a CUDA one on CPU (CUDA).
 """
+import os
 import warnings
 
 import numpy as np
@@ -26,6 +27,15 @@ from test_checkpoint import agent_tensors
 CUDA = torch.cuda.is_available()
 DEVICE = torch.device("cuda" if CUDA else "cpu")
 needs_cuda = pytest.mark.skipif(not CUDA, reason="CUDA only")
+
+
+def report(line: str) -> None:
+    """A number for the GPU session's summary: pytest captures prints, so it is also appended to the
+    file $SCALEAC_GPU_NUMBERS names (benchmark/gpu_session.sh sets it)."""
+    print(line)
+    if os.environ.get("SCALEAC_GPU_NUMBERS"):
+        with open(os.environ["SCALEAC_GPU_NUMBERS"], "a") as f:
+            f.write(line + "\n")
 
 
 def state_agent(module, **extra):
@@ -86,8 +96,10 @@ def short_run_args(module, **extra):
 
 
 @pytest.mark.parametrize("name", list(MODULES))
-def test_two_runs_with_one_seed_are_equal_bit_for_bit(name, tmp_path, rendering):
+def test_two_runs_with_one_seed_are_equal_bit_for_bit(name, tmp_path, request):
     module = MODULES[name]
+    if module is px:  # the state scripts do not render
+        request.getfixturevalue("rendering")
     outs = [module.train(short_run_args(module, cuda=CUDA), run_dir=str(tmp_path / str(i))) for i in range(2)]
     first, second = (agent_tensors(out["checkpoint_path"]) for out in outs)
     assert first[0].keys() == second[0].keys()
@@ -145,8 +157,10 @@ def test_peak_memory_of_the_replay_buffers():
     assert abs(held - expected) <= 0.01 * expected, (held, expected)
     if CUDA:
         peak = torch.cuda.max_memory_allocated() - base
-        print(f"state buffer, 1M rows of Humanoid: {held / 2**30:.2f} GiB of tensors, CUDA peak {peak / 2**30:.2f} GiB")
+        report(f"state buffer, 1M rows of Humanoid: {held / 2**30:.2f} GiB of tensors, CUDA peak {peak / 2**30:.2f} GiB")
         assert peak <= 1.1 * held
+    else:
+        report(f"state buffer, 1M rows of Humanoid: {held / 2**30:.2f} GiB of tensors (CPU: no CUDA peak)")
     del rb
     slots = 2_000_002  # a 1M-step run: T + 1 slots per episode, at most 2 T + 2
     pixel = px.FrameReplayBuffer(slots, (3, 84, 84), 6, 3, 3, 0.99, DEVICE)
@@ -154,9 +168,11 @@ def test_peak_memory_of_the_replay_buffers():
     assert pixel.capacity == (slots if CUDA else px.CPU_INITIAL_SLOTS)  # CUDA: allocated whole, once
     if CUDA:
         peak = torch.cuda.max_memory_allocated() - base
-        print(f"pixel buffer, {slots} slots: {slots * per_slot / 2**30:.2f} GiB of tensors, CUDA peak "
-              f"{peak / 2**30:.2f} GiB")
+        report(f"pixel buffer, {slots} slots: {slots * per_slot / 2**30:.2f} GiB of tensors, CUDA peak "
+               f"{peak / 2**30:.2f} GiB")
         assert peak <= 1.1 * slots * per_slot
+    else:
+        report(f"pixel buffer, {slots} slots: {slots * per_slot / 2**30:.2f} GiB of tensors when full (CPU: it grows)")
 
 
 @needs_cuda

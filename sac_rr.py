@@ -571,8 +571,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             if needs_reset:
                 log.episode(episodic_return, episodic_length, global_step)
 
-            # Learn: `replay_ratio` critic updates per env step; the actor and temperature on every
-            # `policy_update_interval`-th of them and on the last one (REDQ's policy delay)
+            # Learn: K critic updates; the actor and temperature on every T-th and the last (REDQ's policy delay)
             if global_step > learning_starts:
                 log.start_clock(global_step)
                 for n in range(1, args.replay_ratio + 1):

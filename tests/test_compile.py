@@ -121,8 +121,10 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
 
 
 # (graphs, breaks) of one critic + actor update today (docs/scaleac_state.md): breaks at each zero_grad,
-# each backward and (sac_rr) the critics' requires_grad_ switch; the counts may fall, never rise
-MAX_GRAPHS_AND_BREAKS = {"sac_rr": (8, 7), "scaleac_state": (9, 8)}
+# each backward and the critics' requires_grad_ switch; the counts may fall, never rise. sac_rr's were
+# (8, 7) while it sampled outside `SAC.update`: sampling inside it (Line 6 in the update, as scaleac_state)
+# puts the breaks one frame deeper, which costs one resume graph, as scaleac_state has always had
+MAX_GRAPHS_AND_BREAKS = {"sac_rr": (9, 8), "scaleac_state": (9, 8)}
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa], ids=["sac_rr", "scaleac_state"])

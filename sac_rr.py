@@ -571,7 +571,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             if needs_reset:
                 log.episode(episodic_return, episodic_length, global_step)
 
-            # Learn: K critic updates; the actor and temperature on every T-th and the last (REDQ's policy delay)
+            # Learn: replay_ratio critic updates; the actor and temperature on every policy_update_interval-th
+            # and on the last one (REDQ's policy delay)
             if global_step > learning_starts:
                 log.start_clock(global_step)
                 for n in range(1, args.replay_ratio + 1):
@@ -1042,7 +1043,8 @@ def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
     one than the rows: check_resume_flags); a ring wraps only at --buffer-size, which a resume keeps."""
     for k in BUFFER_FIELDS:
         getattr(rb, k)[: state["size"]] = state[k]
-    rb.ptr, rb.size = (state["ptr"] if state["capacity"] == rb.capacity else state["size"] % rb.capacity), state["size"]
+    rb.size = state["size"]
+    rb.ptr = state["ptr"] if state["capacity"] == rb.capacity else rb.size % rb.capacity
     rb.size_tensor.fill_(rb.size)
 
 

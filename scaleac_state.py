@@ -1066,7 +1066,8 @@ def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
     one than the rows: check_resume_flags); a ring wraps only at --buffer-size, which a resume keeps."""
     for k in BUFFER_FIELDS:
         getattr(rb, k)[: state["size"]] = state[k]
-    rb.ptr, rb.size = (state["ptr"] if state["capacity"] == rb.capacity else state["size"] % rb.capacity), state["size"]
+    rb.size = state["size"]
+    rb.ptr = state["ptr"] if state["capacity"] == rb.capacity else rb.size % rb.capacity
     rb.size_tensor.fill_(rb.size)
 
 

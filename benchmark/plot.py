@@ -9,14 +9,18 @@
     python benchmark/plot.py DIR --kind sensitivity --metric eval/episodic_return --out docs/figures/alpha
     # our runs over a peer's published per-seed curves (dashed), up to the steps our runs reach
     python benchmark/plot.py DIR --reference benchmark/reference/sr_sac_authors_cheetah-run.csv --max-step 40000 --out F
+    # a paper figure from its grid's output: only that grid's runs, the figure's panels, a 95% CI band
+    python benchmark/plot.py /scratch/me/paper_fig2 --grid benchmark/sweeps/paper_fig2.json --out figures/paper_fig2
 
 Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
 seed, variant, commit, machine), `config.json` (written by the script: every flag and the suite
 defaults it resolved; `--label actor_q` tells curves apart by one of them) and either `scalars.csv`
-or TensorBoard event files (read with tbparse). Runs are grouped by env id and a label (method, and replay ratio or variant where these
-vary). A curve is the mean over seeds, each seed drawn as a thin line and the band their range
-(minimum to maximum: with 2-5 seeds a bootstrap "95% interval" of the mean is about that range and
-would promise a coverage it does not have); with `--aggregate iqm` several tasks are pooled into the
+or TensorBoard event files (read with tbparse). Runs are grouped by env id and a label (method, and
+replay ratio or variant where these vary). A curve is the mean over seeds. Its band is, by default,
+the seeds' range with each seed drawn as a thin line (with 2-5 seeds a bootstrap "95% interval" of
+the mean is about that range and would promise a coverage it does not have); `--band ci95`, the
+default with `--grid` (6 seeds, the paper's shaded 95% intervals), is the percentile bootstrap
+interval of the mean over seeds. With `--aggregate iqm` several tasks are pooled into the
 interquartile mean with rliable's stratified bootstrap intervals (scores normalised per task by the
 best group mean at that step).
 Figures are written as PNG and PDF, with the runs' commits, machines and seeds in the PNG's
@@ -167,6 +171,20 @@ def mean_and_range(values: np.ndarray):
     return values.mean(axis=0), values.min(axis=0), values.max(axis=0)
 
 
+def mean_and_ci(values: np.ndarray, seed: int = 0):
+    """Mean over seeds (axis 0) and its 95% percentile-bootstrap interval (the seeds resampled with
+    replacement BOOTSTRAP_SAMPLES times, a fixed generator), per column: the paper's shaded 95% CI."""
+    values = np.atleast_2d(values)
+    picks = np.random.default_rng(seed).integers(0, values.shape[0], (BOOTSTRAP_SAMPLES, values.shape[0]))
+    means = values[picks].mean(axis=1)  # [samples, columns]
+    tail = (1 - CONFIDENCE) / 2 * 100
+    return values.mean(axis=0), np.percentile(means, tail, axis=0), np.percentile(means, 100 - tail, axis=0)
+
+
+BANDS = {"range": mean_and_range, "ci95": mean_and_ci}
+BAND_NAMES = {"range": "seeds' min, max", "ci95": "95% bootstrap CI of the mean over seeds"}
+
+
 def iqm_and_ci(score_matrix: np.ndarray, seed: int = 0):
     """IQM over runs x tasks with rliable's stratified bootstrap interval."""
     from rliable import library as rly
@@ -181,6 +199,21 @@ def iqm_and_ci(score_matrix: np.ndarray, seed: int = 0):
 # ---------------------------------------------------------------------------------------------
 # Figures
 # ---------------------------------------------------------------------------------------------
+def grid_runs(path: str, runs: list):
+    """The runs of a sweep grid (by run name), its tasks in the grid's order; its `plot` entry."""
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    import sweep
+
+    with open(path) as f:
+        grid = json.load(f)
+    points = sweep.expand_grid(grid)
+    names = {p.name for p in points}
+    tasks, methods = list(dict.fromkeys(p.env_id for p in points)), list(dict.fromkeys(p.method for p in points))
+    mine = sorted((r for r in runs if os.path.basename(r["dir"]) in names),
+                  key=lambda r: (tasks.index(r["env_id"]), methods.index(r["method"])))  # panels, legends as the grid
+    return mine, grid.get("plot", {}), {"path": path, "points": len(points), "found": len(mine)}
+
+
 def provenance(runs: list) -> dict:
     return {"runs": len(runs),
             "commits": sorted({r.get("commit", "unknown") for r in runs}),
@@ -203,7 +236,9 @@ def save(fig, out: str, meta: dict, command: str) -> None:
     print(f"wrote {out}.png, {out}.pdf, {out}.json")
 
 
-def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
+def plot_curves(runs: list, metrics_: list, by: str, aggregate: str, band: str = "range", columns=None,
+                x_label: str = "env steps"):
+    """One panel per (metric, task), `columns` panels to a row (default: one row per metric)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -212,9 +247,12 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
     groups = group(runs, by)
     reference_labels = {label for (_, label), members in groups.items() if members[0].get("reference")}
     envs = ["all tasks (IQM)"] if aggregate == "iqm" else list(dict.fromkeys(env for env, _ in groups))
-    fig, axes = plt.subplots(len(metrics_), len(envs), figsize=(4.5 * len(envs), 3.2 * len(metrics_)), squeeze=False)
+    panels = [(metric, env) for metric in metrics_ for env in envs]
+    columns = columns or len(envs)
+    rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(4.5 * columns, 3.2 * rows), squeeze=False)
     plotted = {}
-    for row, metric in enumerate(metrics_):
+    for metric in metrics_:
         if aggregate == "iqm":
             for label in dict.fromkeys(lbl for _, lbl in groups):
                 steps, mean, low, high = aggregate_curve(groups, label, metric)
@@ -223,22 +261,23 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str):
             for (env, label), members in groups.items():
                 steps, values = aligned(members, metric)
                 if steps.size:
-                    plotted[(metric, env, label)] = (steps, *mean_and_range(values), values.shape[0], values)
-        for col, env in enumerate(envs):
-            ax = axes[row][col]
-            for (m, e, label), (steps, mean, low, high, n, seeds) in plotted.items():
-                if m == metric and e == env:
-                    style = "--" if label in reference_labels else "-"
-                    line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})", linestyle=style)
-                    ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
-                    for seed_values in seeds if seeds is not None else []:
-                        ax.plot(steps, seed_values, color=line.get_color(), linestyle=style, linewidth=0.6, alpha=0.5)
-            ax.set_title(env if row == 0 else "")
-            ax.set_xlabel("env steps")
-            ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
-            ax.set_ylabel(metric)
-            ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+                    plotted[(metric, env, label)] = (steps, *BANDS[band](values), values.shape[0], values)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (metric, env) in zip(axes.flat, panels):
+        for (m, e, label), (steps, mean, low, high, n, seeds) in plotted.items():
+            if m == metric and e == env:
+                style = "--" if label in reference_labels else "-"
+                line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})", linestyle=style)
+                ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
+                for seed_values in seeds if seeds is not None and band == "range" else []:
+                    ax.plot(steps, seed_values, color=line.get_color(), linestyle=style, linewidth=0.6, alpha=0.5)
+        ax.set_title(env)
+        ax.set_xlabel(x_label)
+        ax.xaxis.set_major_formatter(plt.FuncFormatter(lambda x, _: f"{x / 1000:g}k"))
+        ax.set_ylabel(metric)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     fig.tight_layout()
     return fig, plotted
 
@@ -324,11 +363,11 @@ def fmt(mean, low, high, n) -> str:
     return f"{mean:.4g} [{low:.4g}, {high:.4g}] (n={n})" if n else f"{mean:.4g} [{low:.4g}, {high:.4g}]"
 
 
-def curves_table(plotted: dict, metric: str, table_steps: list) -> str:
+def curves_table(plotted: dict, metric: str, table_steps: list, band: str = "range") -> str:
     envs = list(dict.fromkeys(e for m, e, _ in plotted if m == metric))
     labels = list(dict.fromkeys(lbl for m, _, lbl in plotted if m == metric))
     iqm = any(e[4] is None for e in plotted.values())  # --aggregate iqm: rliable's interval, not seeds
-    band = "95% stratified bootstrap CI of the IQM" if iqm else "seeds' min, max"
+    band = "95% stratified bootstrap CI of the IQM" if iqm else BAND_NAMES[band]
     lines = [f"**{metric}**: mean over seeds [{band}] at each step", "",
              "| task | step | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
     for env in envs:
@@ -363,7 +402,11 @@ def main(argv=None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("paths", nargs="+", help="run directories, or folders holding them (searched recursively)")
     parser.add_argument("--kind", choices=["curves", "final-vs-rr", "ablation", "sensitivity"], default="curves")
-    parser.add_argument("--metric", nargs="+", default=["eval/episodic_return"], help="TensorBoard tags")
+    parser.add_argument("--grid", help="a benchmark/sweeps/paper_*.json grid: only its runs, in its figure's layout "
+                                       "(its `plot` entry: metrics, label, panels per row, x-axis; a 95%% CI band)")
+    parser.add_argument("--metric", nargs="+", help="TensorBoard tags (default: eval/episodic_return)")
+    parser.add_argument("--band", choices=list(BANDS), help="range: the seeds' min to max (the default); ci95: a 95%% "
+                                                             "bootstrap CI of the mean (the default with --grid)")
     parser.add_argument("--label", help="what tells the curves apart: method, replay_ratio, variant, all, or a flag "
                                         "of the runs' config.json, e.g. actor_q (default: whatever varies)")
     parser.add_argument("--methods", nargs="+", help="only these methods")
@@ -378,6 +421,12 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="output path without extension (.png, .pdf, .json are written)")
     args = parser.parse_args(argv)
     runs = load_runs(args.paths)
+    spec, grid_meta = {}, None
+    if args.grid:
+        runs, spec, grid_meta = grid_runs(args.grid, runs)
+    args.metric = args.metric or spec.get("metrics") or ["eval/episodic_return"]
+    args.label = args.label or spec.get("label")
+    args.band = args.band or ("ci95" if args.grid else "range")
     if args.methods:
         runs = [r for r in runs if r["method"] in args.methods]
     if not runs:
@@ -387,6 +436,9 @@ def main(argv=None) -> int:
                  f"(got {args.label!r}, which no run's config.json has)")
     command = "python benchmark/plot.py " + " ".join(argv if argv is not None else sys.argv[1:])
     meta = provenance(runs)
+    if grid_meta:
+        meta["grid"] = grid_meta
+        print(f"grid {args.grid}: {grid_meta['found']} of its {grid_meta['points']} runs found finished")
     if args.reference:
         meta["references"] = args.reference
         runs = runs + [r for path in args.reference for r in load_reference(path)
@@ -394,11 +446,12 @@ def main(argv=None) -> int:
     if args.max_step is not None:
         runs = up_to(runs, args.max_step)
     if args.kind == "curves":
-        fig, plotted = plot_curves(runs, args.metric, args.label or default_label(runs), args.aggregate)
+        fig, plotted = plot_curves(runs, args.metric, args.label or default_label(runs), args.aggregate, args.band,
+                                   spec.get("columns"), spec.get("x", "env steps"))
         save(fig, args.out, meta, command)
         for metric in args.metric:
             steps = args.table_steps or sorted({int(s[-1]) for (m, _, _), (s, *_) in plotted.items() if m == metric})
-            print(curves_table(plotted, metric, steps))
+            print(curves_table(plotted, metric, steps, args.band))
             print()
     else:
         fig, table = plot_final(runs, args.metric[0], args.kind, args.last)

@@ -8,7 +8,14 @@ local executor, a bounded number of runs at a time).
     # on Slurm, one job array
     python benchmark/sweep.py --grid my_grid.json --out /scratch/me/sweep --executor slurm --partition gpu --gpus 1
 
-A grid point is (method, env id, replay ratio, seed, variant). Its run directory is
+    # what a grid costs: its critic updates and hours at measured update rates, nothing run
+    python benchmark/sweep.py --grid benchmark/sweeps/paper_fig2.json --cost
+
+A grid file names methods, env_ids, replay_ratios, seeds, flags (every run's), env_flags (a task's
+own, e.g. its length) and variants (an extra axis of labelled flags), or `parts`: sub-grids that
+take what they do not give from the file, so that each method runs at its own ratios and tasks
+(benchmark/sweeps/paper_*.json, one per figure of the paper). A grid point is (method, env id,
+replay ratio, seed, variant). Its run directory is
 `{out}/runs/{method}__{env}__rr{ratio}__s{seed}[__{variant}]` (the scripts' `--run-name`), so a
 sweep started again skips the points that finished and resumes the others from their checkpoints.
 A finished run gets two small files beside its event file and the script's own `config.json`
@@ -31,7 +38,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Optional
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -64,7 +71,7 @@ class Point:
     seed: int
     variant: str = ""
     variant_flags: list = field(default_factory=list)
-    flags: list = field(default_factory=list)  # flags every point of the grid gets
+    flags: list = field(default_factory=list)  # the grid's, the task's and the part's flags
 
     @property
     def name(self) -> str:
@@ -87,22 +94,35 @@ class Point:
         return argv
 
 
+GRID_KEYS = ("methods", "env_ids", "replay_ratios", "seeds", "flags", "env_flags", "variants", "extra_flags")
+
+
 def expand_grid(grid: dict) -> list:
-    """Every point of a grid {methods, env_ids, replay_ratios, seeds, flags, variants}."""
-    unknown = [m for m in grid["methods"] if m not in METHODS]
+    """Every point of a grid {methods, env_ids, replay_ratios, seeds, flags, env_flags, variants}, or of
+    its `parts`: sub-grids that take every key they do not give from the grid (flags are added to the
+    grid's), so that each method can run at its own replay ratios and tasks."""
+    if grid.get("parts"):
+        top = {k: v for k, v in grid.items() if k in GRID_KEYS}
+        return [point for part in grid["parts"]
+                for point in expand_grid({**top, **part, "flags": split(top.get("flags")) + split(part.get("flags")),
+                                          "env_flags": {**top.get("env_flags", {}), **part.get("env_flags", {})}})]
+    unknown = [m for m in grid.get("methods") or [] if m not in METHODS]
     if unknown:
         raise ValueError(f"--methods: unknown {', '.join(unknown)}; known: {', '.join(METHODS)}")
-    for key in ("env_ids", "replay_ratios", "seeds"):
+    for key in ("methods", "env_ids", "replay_ratios", "seeds"):
         if not grid.get(key):
             raise ValueError(f"--{key.replace('_', '-')}: give at least one value")
     variants = grid.get("variants") or {"": []}
-    flags = grid.get("flags") or []
-    if isinstance(flags, str):
-        flags = shlex.split(flags)
-    return [Point(method, env_id, float(ratio), int(seed), label, shlex.split(v) if isinstance(v, str) else list(v),
-                  list(flags))
+    env_flags = grid.get("env_flags") or {}  # per task, e.g. its length: {"Hopper-v5": "--total-timesteps 125000"}
+    return [Point(method, env_id, float(ratio), int(seed), label, split(v),
+                  split(grid.get("flags")) + split(env_flags.get(env_id)) + split(grid.get("extra_flags")))
             for method in grid["methods"] for env_id in grid["env_ids"] for ratio in grid["replay_ratios"]
             for label, v in variants.items() for seed in grid["seeds"]]
+
+
+def split(flags) -> list:
+    """Flags given as one string or as a list."""
+    return shlex.split(flags) if isinstance(flags, str) else list(flags or [])
 
 
 def run_dir_of(out: str, point: Point) -> str:
@@ -125,6 +145,84 @@ def command(point: Point, out: str, threads: int) -> list:
         resume = ["--resume", os.path.abspath(run_dir)]
         return [sys.executable, script, *resume, "--no-progress-bar"] + (["--num-threads", str(threads)] if threads else [])
     return [sys.executable, script, *point.argv(threads)]
+
+
+# ---------------------------------------------------------------------------------------------
+# What a grid costs: its critic updates, and hours at measured update rates
+# ---------------------------------------------------------------------------------------------
+RATES = os.path.join(ROOT, "benchmark", "sweeps", "rates_cpu_3d1b7c4.json")
+OBS_DIM = {"Hopper-v5": 11, "Walker2d-v5": 17, "Ant-v5": 105, "Humanoid-v5": 348, "dog": 223, "humanoid": 67,
+           "walker": 24}  # the paper's Tables 1-2 (a DMC task by its domain): picks the nearest measured size
+
+
+def load_script(script: str):
+    """One of the three scripts as a module (the sweep asks it what its flags resolve to)."""
+    import importlib.util
+
+    name = script.removesuffix(".py")
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, os.path.join(ROOT, script))
+        sys.modules[name] = module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+def resolved_run(point: Point) -> dict:
+    """What a point's flags mean, as its script resolves them: env steps that update, the replay
+    ratio (Adaptive RR: its higher one, an upper bound), the actor's update interval."""
+    os.environ.setdefault("MUJOCO_GL", "disable")  # dm_control names its tasks without a GL context
+    module = load_script(point.script)
+    try:
+        args = module.parse_args(point.argv(0))
+    except SystemExit:  # tyro printed its message about the flag above
+        raise ValueError(f"{point.name}: {point.script} refused these flags (its message is above)") from None
+    if point.script == "scaleac_pixel.py":
+        ratio = args.adaptive_rr_high if args.adaptive_rr else args.replay_ratio
+        return {"learning_steps": args.total_timesteps - args.learning_starts, "replay_ratio": ratio,
+                "policy_update_interval": 1}
+    resolved = module.suite_defaults(args)
+    return {"learning_steps": args.total_timesteps - resolved["learning_starts"], "replay_ratio": args.replay_ratio,
+            "policy_update_interval": resolved.get("policy_update_interval", args.policy_update_interval)}
+
+
+def update_rate(rates: dict, point: Point, run: dict) -> float:
+    """Critic updates per second of the measured row nearest this point: same script, same actor
+    interval if measured, nearest observation size."""
+    rows = [r for r in rates["rows"] if r["script"] == point.script]
+    if not rows:
+        raise ValueError(f"{rates['path']}: no measured update rate for {point.script}")
+    same = [r for r in rows if r.get("policy_update_interval") == run["policy_update_interval"]] or rows
+    obs_dim = OBS_DIM.get(point.env_id, OBS_DIM.get(point.env_id.split("-")[0], 0))
+    return min(same, key=lambda r: abs(r.get("obs_dim", 0) - obs_dim))["updates_per_s"]
+
+
+def grid_cost(points: list, rates_path: str = RATES) -> dict:
+    """Runs, critic updates and hours of updates (at the rates file's measured rates) of a grid."""
+    with open(rates_path) as f:
+        rates = {**json.load(f), "path": os.path.relpath(rates_path, ROOT)}
+    updates, hours, seen = [], [], {}
+    for point in points:
+        same = replace(point, seed=0)  # the seeds of a point cost the same: its script parses it once
+        run = seen[same.name] = seen.get(same.name) or resolved_run(same)
+        updates.append(max(run["learning_steps"], 0) * run["replay_ratio"])
+        hours.append(updates[-1] / update_rate(rates, point, run) / 3600)
+    return {"runs": len(points), "updates": sum(updates), "hours": sum(hours), "longest_hours": max(hours),
+            "device": rates["device"], "rates": rates["path"]}
+
+
+def cost_cells(cost: dict) -> tuple:
+    """(runs, critic updates, hours, the longest run's hours) as the grids' `about` and the README write them."""
+    def hours(h):
+        return f"{h:.1f}" if h < 10 else f"{float(f'{h:.2g}'):,.0f}"  # two significant digits
+
+    return str(cost["runs"]), f"{cost['updates']:.3g}", hours(cost["hours"]), hours(cost["longest_hours"])
+
+
+def cost_sentence(cost: dict) -> str:
+    """The sentence each paper grid's `about` carries (tests/test_sweep_plot.py checks it is current)."""
+    runs, updates, hours, longest = cost_cells(cost)
+    return (f"{runs} runs, {updates} critic updates, about {hours} hours of updates (the longest run {longest}) on "
+            f"{cost['device']} (an estimate from {cost['rates']})")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -278,12 +376,13 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--grid", help="a JSON file {methods, env_ids, replay_ratios, seeds, flags, variants}; "
-                                       "the flags below override its entries")
+                                       "the flags below override its entries (--flags adds to its flags)")
     parser.add_argument("--methods", nargs="+", help=f"any of: {', '.join(METHODS)}")
     parser.add_argument("--env-ids", nargs="+")
     parser.add_argument("--replay-ratios", nargs="+", type=float)
     parser.add_argument("--seeds", nargs="+", type=int)
-    parser.add_argument("--flags", help="flags every run gets, as one string, e.g. '--total-timesteps 20000'")
+    parser.add_argument("--flags", help="flags every run gets, as one string, e.g. '--total-timesteps 20000'; with "
+                                        "--grid, added after the grid's own (of a flag given twice, the later wins)")
     parser.add_argument("--variant", action="append", default=[], metavar="LABEL=FLAGS",
                         help="an extra axis: runs with these flags, named by LABEL (repeatable)")
     parser.add_argument("--out", default="sweep", help="the folder that holds runs/ and submitit/ logs")
@@ -298,17 +397,22 @@ def parse_args(argv=None):
     parser.add_argument("--gpus", type=int, default=0, help="GPUs per job")
     parser.add_argument("--mem-gb", type=int, default=16, help="memory per job, GB (Slurm)")
     parser.add_argument("--dry-run", action="store_true", help="print every command, run nothing")
+    parser.add_argument("--cost", action="store_true", help="print the grid's critic updates and hours, run nothing")
+    parser.add_argument("--rates", default=RATES, help="measured update rates for --cost (a JSON file like the "
+                                                       "default)")
     args = parser.parse_args(argv)
     grid = {}
     if args.grid:
         with open(args.grid) as f:
             grid = json.load(f)
-    for key in ("methods", "env_ids", "replay_ratios", "seeds", "flags"):
+    for key in ("methods", "env_ids", "replay_ratios", "seeds"):
         if getattr(args, key) is not None:
             grid[key] = getattr(args, key)
+    if args.flags is not None:
+        grid["extra_flags" if args.grid else "flags"] = args.flags
     if args.variant:
         grid["variants"] = dict(v.split("=", 1) for v in args.variant)
-    if not grid.get("methods"):
+    if not grid.get("methods") and not grid.get("parts"):
         parser.error(f"--methods (or a --grid file): give at least one of {', '.join(METHODS)}")
     if args.parallel < 1:
         parser.error("--parallel must be an integer >= 1")
@@ -326,7 +430,23 @@ def main(argv=None) -> int:
     names = [p.name for p in points]
     if len(set(names)) != len(names):
         sys.exit("error: two grid points share a run name: give the variants distinct labels")
+    if args.cost:
+        try:
+            parts = {}
+            for point in points:  # one line per method and replay ratio
+                parts.setdefault(f"{point.method} RR {point.replay_ratio:g}", []).append(point)
+            for label, members in parts.items():
+                print(f"{label}: {cost_sentence(grid_cost(members, args.rates))}")
+            print(f"the grid: {cost_sentence(grid_cost(points, args.rates))}")
+        except ValueError as error:
+            sys.exit(f"error: {error}")
+        return 0
     if args.dry_run:
+        try:  # each point's flags as its script reads them (once for all seeds): a typo fails here, not on a cluster
+            for point in {replace(p, seed=0).name: p for p in points}.values():
+                resolved_run(point)
+        except ValueError as error:
+            sys.exit(f"error: {error}")
         for point in points:
             state = "finished, skipped" if is_finished(run_dir_of(args.out, point)) else "to run"
             print(f"# {point.name} ({state})")

@@ -2,6 +2,7 @@
 import json
 import os
 import shlex
+import shutil
 import subprocess
 import sys
 import threading
@@ -30,7 +31,7 @@ def run_sweep(*argv):
 # sweep.py
 # ------------------------------------------------------------------------------------------
 def test_dry_run_prints_every_command_of_the_grid(tmp_path):
-    result = run_sweep("--methods", "scaleac", "redq", "sac-critic-rr", "--env-ids", "Hopper-v5", "dog-run",
+    result = run_sweep("--methods", "scaleac", "redq", "scaleac-no-ras", "--env-ids", "Hopper-v5", "dog-run",
                        "--replay-ratios", "8", "32", "--seeds", "1", "2", "--variant", "a=--shrink-perturb-alpha 0.6",
                        "--variant", "b=--shrink-perturb-alpha 0.8", "--flags", "--total-timesteps 1000",
                        "--out", str(tmp_path), "--dry-run")
@@ -368,3 +369,125 @@ def test_untrained_returns_reproduce_a_runs_evaluations_before_learning(tmp_path
     # after learning the actor has moved: the untrained one no longer gives the logged value
     assert untrained_returns.untrained_returns("cheetah-run", seed, style, 90, 2, episode_steps) != pytest.approx(
         logged[1][2], rel=1e-6)
+
+
+# ------------------------------------------------------------------------------------------
+# The paper's figures as grids (benchmark/sweeps/paper_*.json)
+# ------------------------------------------------------------------------------------------
+PAPER_GRIDS = sorted(f for f in os.listdir(os.path.join(ROOT, "benchmark", "sweeps")) if f.startswith("paper_"))
+
+
+def test_grid_parts_give_each_method_its_own_ratios_tasks_and_flags():
+    grid = {"seeds": [1, 2], "flags": "--eval-episodes 5", "env_flags": {"Hopper-v5": "--total-timesteps 125000"},
+            "env_ids": ["Hopper-v5", "dog-run"],
+            "parts": [{"methods": ["sac"], "replay_ratios": [1]},
+                      {"methods": ["scaleac"], "replay_ratios": [256], "env_ids": ["dog-run"],
+                       "flags": "--total-timesteps 1000000"}]}
+    points = sweep.expand_grid(grid)
+    assert [p.name for p in points] == ["sac__Hopper-v5__rr1__s1", "sac__Hopper-v5__rr1__s2", "sac__dog-run__rr1__s1",
+                                        "sac__dog-run__rr1__s2", "scaleac__dog-run__rr256__s1",
+                                        "scaleac__dog-run__rr256__s2"]
+    assert points[0].flags == ["--eval-episodes", "5", "--total-timesteps", "125000"]  # the grid's, then the task's
+    assert points[2].flags == ["--eval-episodes", "5"]
+    assert points[4].flags == ["--eval-episodes", "5", "--total-timesteps", "1000000"]  # and the part's
+
+
+def test_command_line_flags_are_added_after_a_grids_own(tmp_path):
+    path = tmp_path / "grid.json"
+    path.write_text(json.dumps({"methods": ["scaleac"], "env_ids": ["dog-run"], "replay_ratios": [64], "seeds": [1],
+                                "flags": "--total-timesteps 1000000 --eval-episodes 5"}))
+    _, grid = sweep.parse_args(["--grid", str(path), "--flags", "--total-timesteps 20000 --cudagraphs"])
+    point, = sweep.expand_grid(grid)
+    assert point.flags == ["--total-timesteps", "1000000", "--eval-episodes", "5", "--total-timesteps", "20000",
+                           "--cudagraphs"]
+    assert sweep.grid_cost([point])["updates"] == (20_000 - 10_000) * 64  # the later flag wins, as in tyro
+
+
+def test_cost_counts_the_updates_each_script_makes():
+    """Critic updates = (env steps - the learning starts the script resolves) x replay ratio; hours at
+    the nearest measured rate of the same script and actor interval."""
+    rates = json.load(open(sweep.RATES))
+    grid = {"seeds": [1], "parts": [
+        {"methods": ["scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [64], "flags": "--total-timesteps 125000"},
+        {"methods": ["sac"], "env_ids": ["dog-run"], "replay_ratios": [1], "flags": "--total-timesteps 1000000"}]}
+    hopper, dog = sweep.expand_grid(grid)
+    assert sweep.grid_cost([hopper])["updates"] == (125_000 - 5000) * 64  # REDQ's 5000 random steps
+    assert sweep.grid_cost([dog])["updates"] == 1_000_000 - 10_000  # SR-SAC's 10k on DMC
+    rate = next(r["updates_per_s"] for r in rates["rows"] if r["row"] == "scaleac_state Hopper (11, 3) T_theta=20")
+    assert sweep.grid_cost([hopper])["hours"] == pytest.approx(120_000 * 64 / rate / 3600)
+    pixel = sweep.expand_grid({"methods": ["adaptive-rr"], "env_ids": ["hopper-hop"], "replay_ratios": [0.5],
+                               "seeds": [1], "flags": "--total-timesteps 12000"})
+    assert sweep.grid_cost(pixel)["updates"] == (12_000 - 2000) * 2.0  # Adaptive RR at its higher ratio: a bound
+    with pytest.raises(ValueError, match="refused these flags"):
+        sweep.grid_cost(sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1],
+                                           "seeds": [1], "flags": "--no-such-flag 1"}))
+
+
+def test_rates_are_those_of_the_committed_benchmark_output():
+    rates = json.load(open(sweep.RATES))
+    with open(os.path.join(ROOT, "benchmark", "results", "update_speed_3d1b7c4.txt")) as f:
+        measured = f.read()
+    for row in rates["rows"]:
+        assert f"{row['row']}: ours {row['updates_per_s']:g} upd/s" in measured
+
+
+@pytest.mark.parametrize("name", PAPER_GRIDS)
+def test_each_paper_grid_dry_runs_and_states_its_current_cost(name, tmp_path):
+    path = os.path.join(ROOT, "benchmark", "sweeps", name)
+    grid = json.load(open(path))
+    points = sweep.expand_grid(grid)
+    assert {p.seed for p in points} == {1, 2, 3, 4, 5, 6}
+    result = run_sweep("--grid", path, "--dry-run", "--out", str(tmp_path))  # every point parsed by its script
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.count("--run-name") == len(points) == len({p.name for p in points})
+    cost = sweep.grid_cost(points)
+    assert f"Cost: {sweep.cost_sentence(cost)}." in grid["about"]
+    assert grid["plot"]["metrics"]
+    readme = open(os.path.join(ROOT, "README.md")).read().splitlines()
+    row, = [line for line in readme if f"`--grid benchmark/sweeps/{name}`" in line]  # its README row, current
+    assert row.endswith("| " + " | ".join(sweep.cost_cells(cost)) + " |")
+
+
+def test_a_paper_figure_from_a_grid_output(tmp_path, capsys):
+    """plot.py --grid: only the grid's runs, its tasks as panels in its order, one row per metric,
+    the mean over 6 seeds with a 95% bootstrap interval."""
+    grid = {"seeds": [1, 2, 3, 4, 5, 6], "env_ids": ["walker-walk", "Hopper-v5"],
+            "parts": [{"methods": ["scaleac"], "replay_ratios": [64]}, {"methods": ["sac"], "replay_ratios": [1]}],
+            "plot": {"metrics": ["eval/episodic_return", "dormant/critic"], "label": "replay_ratio"}}
+    path = tmp_path / "grid.json"
+    path.write_text(json.dumps(grid))
+    for point in sweep.expand_grid(grid):
+        high = 6.0 if point.seed > 3 else 0.0  # seeds 1-3 end at 0, 4-6 at 6: mean 3
+        value = high if point.method == "scaleac" else 1.0
+        for tag in grid["plot"]["metrics"]:
+            fake_run(tmp_path / tag.replace("/", "_"), point.method, point.env_id, point.seed, [value, value],
+                     ratio=int(point.replay_ratio), tag=tag)
+    fake_run(tmp_path / "other", "redq", "Hopper-v5", 1, [5.0, 5.0], ratio=20)  # not the grid's
+    # one run directory per point: merge the two metrics' rows
+    for point in sweep.expand_grid(grid):
+        merged = tmp_path / "out" / "runs" / point.name
+        merged.mkdir(parents=True)
+        first, second = (tmp_path / t.replace("/", "_") / "runs" / point.name for t in grid["plot"]["metrics"])
+        (merged / "run.json").write_text((first / "run.json").read_text())
+        (merged / "scalars.csv").write_text((first / "scalars.csv").read_text()
+                                            + "".join((second / "scalars.csv").read_text().splitlines(True)[1:]))
+    shutil.copytree(tmp_path / "other" / "runs", tmp_path / "out" / "runs", dirs_exist_ok=True)
+    out = tmp_path / "fig"
+    assert plot.main([str(tmp_path / "out"), "--grid", str(path), "--out", str(out), "--table-steps", "10000"]) == 0
+    text = capsys.readouterr().out
+    assert "grid " + str(path) + ": 24 of its 24 runs found finished" in text
+    assert "95% bootstrap CI of the mean over seeds" in text and "redq" not in text
+    row = next(line for line in text.splitlines() if line.startswith("| walker-walk | 10000 |")).split("|")
+    header = next(line for line in text.splitlines() if line.startswith("| task | step |")).split("|")
+    cells = {header[i].strip(): row[i].strip() for i in range(3, len(header) - 1)}
+    low, high = (float(x) for x in cells["scaleac RR 64"].split("[")[1].split("]")[0].split(","))
+    assert cells["scaleac RR 64"].startswith("3 [") and 0.5 < low < 1.6 and 4.4 < high < 5.5  # not the range 0-6
+    assert cells["sac RR 1"].startswith("1 [1, 1]")  # identical seeds: no width
+    meta = json.loads((tmp_path / "fig.json").read_text())
+    assert meta["grid"]["points"] == 24 and meta["runs"] == 24 and meta["seeds"] == [1, 2, 3, 4, 5, 6]
+    runs, spec, _ = plot.grid_runs(str(path), plot.load_runs([str(tmp_path / "out")]))
+    fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95")
+    titles = [(ax.get_ylabel(), ax.get_title()) for ax in fig.axes if ax.get_visible()]
+    assert titles == [(m, e) for m in spec["metrics"] for e in ["walker-walk", "Hopper-v5"]]
+    fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95", columns=3)
+    assert len(fig.axes) == 6 and sum(ax.get_visible() for ax in fig.axes) == 4  # 2 rows of 3, two left empty

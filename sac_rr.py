@@ -547,13 +547,11 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     checkpoints = Checkpoints(args, run_dir, global_step)
 
     def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
-        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
                           "rng": rng_states(env, measure_rng, device),
                           "run": dict(global_step=global_step, num_updates=num_updates, actor_updates=actor_updates,
                                       updates_since_reset=updates_since_reset, reset_at_updates=reset_at_updates,
-                                      reset_steps=reset_steps, last_eval=last_eval)}, agent)
-        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
+                                      reset_steps=reset_steps, last_eval=last_eval)}, agent, log)
 
     with closing(log), stop_signals() as stop, closing(env), closing(eval_env):
         needs_reset = True
@@ -612,10 +610,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 log.scalars({"charts/resets": len(reset_steps), "charts/reset_at_update": num_updates}, global_step)
             log.step()
 
-            if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
-                save()
-            if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
-                save()
+            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
+                save()  # first episode end past each --checkpoint-interval
+            if stop:  # this step is done and kept: stop
                 raise KeyboardInterrupt(stop[0])
         save()  # the end of a run is always kept
         if args.save_model:
@@ -1093,14 +1090,16 @@ class Checkpoints:
     def due(self, global_step: int, episode_done: bool) -> bool:
         return bool(self.interval) and episode_done and global_step >= self.next
 
-    def save(self, checkpoint: dict, agent) -> None:
+    def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
         step = checkpoint["run"]["global_step"]
         bad = non_finite_parameters(agent.param_groups())
         if bad:  # never written over the last good checkpoint
             raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
+        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         save_checkpoint(checkpoint, self.path)
         self.next = (step // self.interval + 1) * self.interval if self.interval else 0
+        log.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
 
 def save_checkpoint(state: dict, path: str) -> None:

@@ -673,12 +673,13 @@ class UpdateSchedule:
     episode that ends at the check with the previous check's value (at the first check: the FAU
     of the first update) and switches when they differ by at most `fau_gap`."""
 
-    def __init__(self, args: Args):
+    def __init__(self, args: Args, state: Optional[dict] = None):
         self.args = args
         self.replay_ratio = args.adaptive_rr_low if args.adaptive_rr else args.replay_ratio
         self.credit = 0.0
         self.last_fau: Optional[float] = None
         self.switched_at: Optional[int] = None
+        vars(self).update(state or {})  # on resume: the checkpoint's (see state())
 
     def updates_this_step(self) -> int:
         self.credit += self.replay_ratio
@@ -686,10 +687,13 @@ class UpdateSchedule:
         self.credit -= n
         return n
 
-    def record_initial_fau(self, agent: VisualScaleAC) -> None:
-        """The FAU of the first update(s): what the first check compares with."""
-        if self.args.adaptive_rr and self.last_fau is None and agent.fau_count > 0:
-            self.last_fau = agent.fau_sum.item() / agent.fau_count
+    def count_updates(self, agent: VisualScaleAC, n_updates: int) -> None:
+        """After a step's updates: their number for the FAU mean; the first update's FAU is what the
+        first check compares with."""
+        if self.args.adaptive_rr:
+            agent.fau_count += n_updates
+            if self.last_fau is None and agent.fau_count > 0:
+                self.last_fau = agent.fau_sum.item() / agent.fau_count
 
     def on_episode_end(self, episode: int, agent: VisualScaleAC, global_step: int) -> bool:
         """Adaptive RR's check at an episode end; True when it switches the ratio now."""
@@ -706,26 +710,25 @@ class UpdateSchedule:
             agent.fau_count = 0
         return self.switched_at == global_step
 
+    def state(self) -> dict:  # what a checkpoint keeps (a resume sets these attributes back)
+        return {k: v for k, v in vars(self).items() if k != "args"}
+
 
 # ---------------------------------------------------------------------------------------------
 # Training: Algorithm 2
 # ---------------------------------------------------------------------------------------------
 def train(args: Args, run_dir: Optional[str] = None) -> dict:
-    """Runs (or resumes) one run of Algorithm 2. Returns the agent, buffer and counters (for the
-    tests)."""
+    """Runs (or resumes) one run of Algorithm 2. Returns the agent, buffer and counters (for the tests)."""
     args, run_dir, checkpoint, device, resolved = start_run(args, run_dir)  # appendix: checks, resume, seeds
     env, eval_env = (make_env(args, seed, resolved["camera_id"]) for seed in (args.seed, args.seed + 10_000))
     act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
     agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)  # Line 1
-    # one slot per frame: T steps of an episode take T + 1 slots
     rb = FrameReplayBuffer(min(resolved["buffer_size"], 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
-                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)
-    schedule = UpdateSchedule(args)
+                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)  # T steps: T + 1 frames
+    schedule = UpdateSchedule(args, checkpoint["schedule"] if checkpoint else None)
     # measurements draw their replay samples from their own generator: measuring never changes the run
     measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)  # on the CPU: resumable anywhere
     counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
-    if checkpoint:
-        load_schedule_state(schedule, checkpoint["schedule"])
     global_step, episode = counters.get("global_step", 0), counters.get("episode", 0)
     num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
     shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
@@ -734,14 +737,12 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     checkpoints = Checkpoints(args, run_dir, global_step)
 
     def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
-        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
                           "rng": rng_states(env, measure_rng, device),
-                          "schedule": schedule_state(schedule), "by_frame": log.by_frame_after(global_step),
+                          "schedule": schedule.state(), "by_frame": log.by_frame_after(global_step),
                           "run": dict(global_step=global_step, num_updates=num_updates, actor_updates=actor_updates,
                                       episode=episode, shrink_perturb_steps=shrink_perturb_steps,
-                                      last_eval=last_eval)}, agent)
-        log.say(f"global_step={global_step}, checkpoint written: {checkpoints.path}", with_bar=True)
+                                      last_eval=last_eval)}, agent, log)
 
     with closing(log), stop_signals() as stop:
         needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
@@ -751,7 +752,6 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 obs = stack.reset(frame)
                 rb.add_first(frame)
                 episodic_return, episodic_length, needs_reset = 0.0, 0, False
-            frames_done = global_step * args.action_repeat
             agent.std.fill_(std_schedule(global_step, resolved["std_schedule_steps"]))
             # Line 3: a_t = mu(s_t) + noise of the scheduled std (uniform random during the seed frames)
             action = env.action_space.sample() if global_step <= args.learning_starts else agent.act(obs)
@@ -761,11 +761,10 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             obs, needs_reset = stack.step(frame), terminated or truncated
             if needs_reset:
                 episode += 1
-                log.episode(episodic_return, episodic_length, global_step)
-                log.scalar_by_frame("charts/episodic_return_by_frame", episodic_return, frames_done)
+                log.episode(episodic_return, episodic_length, global_step)  # and by frame
                 if schedule.on_episode_end(episode, agent, global_step):  # Adaptive RR switched its ratio now
                     log.scalars({"charts/adaptive_rr_switch_step": global_step,
-                                 "charts/adaptive_rr_switch_frame": frames_done}, global_step)
+                                 "charts/adaptive_rr_switch_frame": global_step * args.action_repeat}, global_step)
 
             if global_step > args.learning_starts:
                 log.start_clock(global_step)
@@ -778,11 +777,10 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                         else:
                             stats = critic_step()  # Lines 6-12
                 num_updates += n_updates
-                agent.fau_count += n_updates if args.adaptive_rr else 0
-                schedule.record_initial_fau(agent)
+                schedule.count_updates(agent, n_updates)
                 check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
                 if global_step % args.log_interval == 0:
-                    log.losses(agent.logged(stats), global_step, frames=frames_done, gradient_updates=num_updates,
+                    log.losses(agent.logged(stats), global_step, gradient_updates=num_updates,
                                actor_updates=actor_updates, replay_ratio=schedule.replay_ratio,
                                exploration_std=agent.std)
 
@@ -793,8 +791,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode, for --capture-video
                 last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
-                                           global_step, frames)
-                log.scalar_by_frame("eval/episodic_return_by_frame", last_eval, frames_done)
+                                           global_step, frames)  # and by frame
 
             # Lines 18-19: Shrink & Perturb every T_R agent steps
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
@@ -809,19 +806,17 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
             log.step()
 
-            if checkpoints.due(global_step, episode_done=needs_reset):  # at the first episode end past each interval
-                save()
-            if stop:  # SIGTERM / SIGINT: this step is done; keep it and stop
-                save()
+            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
+                save()  # first episode end past each --checkpoint-interval
+            if stop:  # this step is done and kept: stop
                 raise KeyboardInterrupt(stop[0])
         save()  # the end of a run is always kept
         if args.save_model:
             save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
         log.finish(global_step, last_eval)
     return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
-            "schedule": schedule, "shrink_perturb_steps": shrink_perturb_steps, "run_dir": run_dir,
-            "adaptive_rr_switch": schedule.switched_at, "resolved": resolved, "last_eval": last_eval,
-            "checkpoint_path": checkpoints.path}
+            "schedule": schedule, "adaptive_rr_switch": schedule.switched_at, "run_dir": run_dir, "resolved": resolved,
+            "shrink_perturb_steps": shrink_perturb_steps, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
 
 
 def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, frames: Optional[list] = None) -> list:
@@ -1228,9 +1223,22 @@ class FrameRunLog(RunLog):
 
     def __init__(self, args: Args, run_dir: str, resolved: dict, checkpoint: Optional[dict]):
         super().__init__(args, run_dir, resolved, resumed_at=checkpoint["run"]["global_step"] if checkpoint else None)
+        self.action_repeat = args.action_repeat  # frames per agent step
         self.by_frame = checkpoint.get("by_frame", []) if checkpoint else []
         for tag, frames, value in self.by_frame:
             self.scalars({tag: value}, frames)
+
+    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
+        super().episode(episodic_return, episodic_length, step)
+        self.scalar_by_frame("charts/episodic_return_by_frame", episodic_return, step * self.action_repeat)
+
+    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
+        mean = super().evaluation(returns, step, frames)
+        self.scalar_by_frame("eval/episodic_return_by_frame", mean, step * self.action_repeat)
+        return mean
+
+    def losses(self, stats: dict, step: int, **counts) -> None:
+        super().losses(stats, step, frames=step * self.action_repeat, **counts)
 
     def scalar_by_frame(self, tag: str, value: float, frames: int) -> None:
         self.scalars({tag: value}, frames)
@@ -1314,16 +1322,6 @@ def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
     rb.size_tensor.fill_(rb.size)
 
 
-def schedule_state(schedule: UpdateSchedule) -> dict:
-    return {"replay_ratio": schedule.replay_ratio, "credit": schedule.credit, "last_fau": schedule.last_fau,
-            "switched_at": schedule.switched_at}
-
-
-def load_schedule_state(schedule: UpdateSchedule, state: dict) -> None:
-    schedule.replay_ratio, schedule.credit = state["replay_ratio"], state["credit"]
-    schedule.last_fau, schedule.switched_at = state["last_fau"], state["switched_at"]
-
-
 def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     """torch's generators (CUDA's of the training device only), the measurements' own, the training
     env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
@@ -1369,14 +1367,16 @@ class Checkpoints:
     def due(self, global_step: int, episode_done: bool) -> bool:
         return bool(self.interval) and episode_done and global_step >= self.next
 
-    def save(self, checkpoint: dict, agent) -> None:
+    def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
         step = checkpoint["run"]["global_step"]
         bad = non_finite_parameters(agent.param_groups())
         if bad:  # never written over the last good checkpoint
             raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
+        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         save_checkpoint(checkpoint, self.path)
         self.next = (step // self.interval + 1) * self.interval if self.interval else 0
+        log.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
 
 def save_checkpoint(state: dict, path: str) -> None:

@@ -230,8 +230,7 @@ def test_adaptive_rr_switches_when_the_critic_fau_settles():
     agent, _ = make_agent()
     assert schedule.replay_ratio == 0.5
     agent.fau_sum.fill_(0.6)
-    agent.fau_count = 1
-    schedule.record_initial_fau(agent)
+    schedule.count_updates(agent, 1)
     assert schedule.last_fau == pytest.approx(0.6)
 
     def episode_with_fau(episode, fau, step):

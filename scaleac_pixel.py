@@ -1337,22 +1337,19 @@ def rng_states(env, measure_rng: torch.Generator, device) -> dict:
     return states
 
 
-def set_rng_states(states: dict, env, measure_rng: torch.Generator, device) -> None:
+def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
+    """Agent, buffer and generators (those of rng_states) as the checkpoint left them; returns its counters."""
+    load_agent_state(agent, checkpoint["agent"])
+    load_buffer_state(rb, checkpoint["buffer"])
+    states = checkpoint["rng"]
     torch.set_rng_state(states["torch"])
     measure_rng.set_state(states["measure"])
-    if "cuda" in states and device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded CUDA generator
-        torch.cuda.set_rng_state(states["cuda"], device)
+    if "cuda" in states and rb.device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded generator
+        torch.cuda.set_rng_state(states["cuda"], rb.device)
     env.unwrapped.np_random.bit_generator.state = states["env"]
     env.action_space.np_random.bit_generator.state = states["action_space"]
     if "dmc_task" in states:
         env.unwrapped._env.task.random.set_state(tuple(states["dmc_task"]))
-
-
-def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
-    """Agent, buffer and generators as the checkpoint left them; returns its counters."""
-    load_agent_state(agent, checkpoint["agent"])
-    load_buffer_state(rb, checkpoint["buffer"])
-    set_rng_states(checkpoint["rng"], env, measure_rng, rb.device)
     return checkpoint["run"]
 
 
@@ -1362,10 +1359,10 @@ class Checkpoints:
 
     def __init__(self, args: Args, run_dir: str, global_step: int):
         self.path, self.interval = os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
-        self.next = (global_step // self.interval + 1) * self.interval if self.interval else 0
+        self.last = global_step  # the step of the last save (a resume: the checkpoint's)
 
-    def due(self, global_step: int, episode_done: bool) -> bool:
-        return bool(self.interval) and episode_done and global_step >= self.next
+    def due(self, global_step: int, episode_done: bool) -> bool:  # past a multiple the last save was not past
+        return bool(self.interval) and episode_done and global_step // self.interval > self.last // self.interval
 
     def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
         step = checkpoint["run"]["global_step"]
@@ -1375,7 +1372,7 @@ class Checkpoints:
                                  f"the last good checkpoint {self.path} is kept")
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
         save_checkpoint(checkpoint, self.path)
-        self.next = (step // self.interval + 1) * self.interval if self.interval else 0
+        self.last = step
         log.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
 

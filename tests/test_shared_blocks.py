@@ -22,7 +22,7 @@ SHARED = {
                                 "buffer_state", "load_buffer_state", "keep_freed_cpu_memory", "resolve_target_entropy",
                                 "CudaGraphed"]},
     **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "RunLog", "rng_states",
-                              "CheckpointError", "NonFiniteError", "set_rng_states", "restore_run",
+                              "CheckpointError", "NonFiniteError", "restore_run",
                               "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
                               "non_finite_parameters", "check_finite", "canonical_env_id", "parse_args",
                               "check_flag_rules", "FlagError", "require", "write_config", "git_commit",

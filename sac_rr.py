@@ -385,14 +385,15 @@ class SAC:
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
         self.target_entropy = -float(act_dim) if target_entropy is None else target_entropy  # SAC's -|A| if not given
         # one Adam per network over stacked weights: Adam is elementwise, so this equals one Adam per critic;
-        # fused: one kernel per step instead of a dozen passes over the weights
+        # speed: fused, one kernel per step instead of a dozen passes over the weights; capturable for
+        # --cudagraphs (appendix). Neither changes what Adam computes.
         adam = dict(fused=True, capturable=args.cudagraphs)
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, **adam)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr, **adam)
         self.initial_params = {name: [p.detach().clone() for p in ps] for name, ps in self.param_groups().items()}
 
-    def param_groups(self) -> dict:
+    def param_groups(self) -> dict:  # for the appendix's non-finite guard: every parameter, by network
         return {
             "actor": list(self.actor.parameters()),
             "qf": list(self.qf.parameters()),
@@ -463,7 +464,7 @@ class SAC:
         return stats
 
     def logged(self, stats: dict) -> dict:
-        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        """Logging only: the losses/* of an update's outputs, computed at log steps only (no other update pays for
         them): the critics' MSEs (their mean is qf_loss, as CleanRL logs it), Q values, entropy."""
         qf_losses, q_values = stats["qf_losses"], stats["q_values"]
         out = {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
@@ -543,8 +544,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     updates_since_reset, last_eval = counters.get("updates_since_reset", 0), counters.get("last_eval", float("nan"))
     reset_steps, reset_at_updates = counters.get("reset_steps", []), counters.get("reset_at_updates", [])
     critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
-    checkpoints = Checkpoints(args, run_dir, global_step)
+    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)  # appendix: logging
+    checkpoints = Checkpoints(args, run_dir, global_step)  # appendix: when and where checkpoints go
 
     def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
         checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
@@ -572,7 +573,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             # Learn: replay_ratio critic updates; the actor and temperature on every policy_update_interval-th
             # and on the last one (REDQ's policy delay)
             if global_step > learning_starts:
-                log.start_clock(global_step)
+                log.start_clock(global_step)  # appendix: SPS from the first learning step
                 for n in range(1, args.replay_ratio + 1):
                     if n % args.policy_update_interval == 0 or n == args.replay_ratio:
                         stats = critic_and_actor_step()
@@ -608,7 +609,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 reset_steps.append(global_step)
                 reset_at_updates.append(num_updates)
                 log.scalars({"charts/resets": len(reset_steps), "charts/reset_at_update": num_updates}, global_step)
-            log.step()
+            log.step()  # appendix: the progress bar
 
             if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
                 save()  # first episode end past each --checkpoint-interval

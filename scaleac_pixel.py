@@ -534,7 +534,8 @@ class VisualScaleAC:
                                     args.num_critics).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        adam = dict(lr=lr, fused=True, capturable=args.cudagraphs)  # fused: one kernel per step
+        # speed: fused, one kernel per step; capturable for --cudagraphs (appendix); the same Adam either way
+        adam = dict(lr=lr, fused=True, capturable=args.cudagraphs)
         self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), **adam)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), **adam)
@@ -548,7 +549,7 @@ class VisualScaleAC:
     def optimizers(self) -> dict:
         return {"encoder": self.encoder_optimizer, "critic": self.critic_optimizer, "actor": self.actor_optimizer}
 
-    def param_groups(self) -> dict:
+    def param_groups(self) -> dict:  # for the appendix's non-finite guard: every parameter, by network
         return {**{name: list(m.parameters()) for name, m in self.networks().items()},
                 "critic_target": list(self.critic_target.parameters())}
 
@@ -608,7 +609,7 @@ class VisualScaleAC:
         return {"actor_loss": actor_loss.detach()}
 
     def logged(self, stats: dict) -> dict:
-        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        """Logging only: the losses/* of an update's outputs, computed at log steps only (no other update pays for
         them): qf_loss is the heads' mean MSE, q_ensemble_std their spread."""
         q_values = stats["q_values"]
         spread = q_values.std(dim=0).mean() if self.args.num_critics > 1 else torch.zeros((), device=self.device)
@@ -733,8 +734,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
     shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
     critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = FrameRunLog(args, run_dir, resolved, checkpoint)
-    checkpoints = Checkpoints(args, run_dir, global_step)
+    log = FrameRunLog(args, run_dir, resolved, checkpoint)  # appendix: logging
+    checkpoints = Checkpoints(args, run_dir, global_step)  # appendix: when and where checkpoints go
 
     def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
         checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
@@ -767,7 +768,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                                  "charts/adaptive_rr_switch_frame": global_step * args.action_repeat}, global_step)
 
             if global_step > args.learning_starts:
-                log.start_clock(global_step)
+                log.start_clock(global_step)  # appendix: SPS from the first learning step
                 n_updates = schedule.updates_this_step()  # N_RR this step: a fraction accumulates over steps
                 with updates_on_the_heap(device):  # appendix: CPU allocator
                     for n_rr in range(1, n_updates + 1):  # Line 5
@@ -804,7 +805,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
                 shrink_perturb_steps.append(global_step)
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
-            log.step()
+            log.step()  # appendix: the progress bar
 
             if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
                 save()  # first episode end past each --checkpoint-interval

@@ -427,7 +427,8 @@ class ScaleAC:
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
         self.target_entropy = target_entropy
         # one Adam over the stacked critic weights: Adam is elementwise, so this equals N Adams;
-        # fused: one kernel per step instead of a dozen passes over the weights
+        # speed: fused, one kernel per step instead of a dozen passes over the weights; capturable for
+        # --cudagraphs (appendix). Neither changes what Adam computes.
         adam = dict(fused=True, capturable=args.cudagraphs)
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, **adam)
@@ -438,7 +439,7 @@ class ScaleAC:
             "qf": [p.detach().clone() for p in self.qf.parameters()],
         }
 
-    def param_groups(self) -> dict:
+    def param_groups(self) -> dict:  # for the appendix's non-finite guard: every parameter, by network
         return {"actor": list(self.actor.parameters()), "critic": list(self.qf.parameters()),
                 "critic_target": list(self.qf_target.parameters()), "log_alpha": [self.log_alpha]}
 
@@ -504,7 +505,7 @@ class ScaleAC:
         return stats
 
     def logged(self, stats: dict) -> dict:
-        """The losses/* of an update's outputs, computed at log steps only (no other update pays for
+        """Logging only: the losses/* of an update's outputs, computed at log steps only (no other update pays for
         them): qf_loss is the critics' mean MSE, q_ensemble_std their spread."""
         q_values = stats["q_values"]
         out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
@@ -568,8 +569,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
     critic_updates, actor_updates = counters.get("critic_updates", 0), counters.get("actor_updates", 0)
     shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
     critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)
-    checkpoints = Checkpoints(args, run_dir, global_step)
+    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)  # appendix: logging
+    checkpoints = Checkpoints(args, run_dir, global_step)  # appendix: when and where checkpoints go
 
     def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
         checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
@@ -595,7 +596,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 log.episode(episodic_return, episodic_length, global_step)
 
             if global_step > learning_starts:
-                log.start_clock(global_step)
+                log.start_clock(global_step)  # appendix: SPS from the first learning step
                 for n_rr in range(1, args.replay_ratio + 1):  # Line 5
                     if n_rr % policy_update_interval == 0 or n_rr == args.replay_ratio:  # Line 14
                         stats = critic_and_actor_step()  # Lines 6-12, then Line 15
@@ -627,7 +628,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
                 shrink_perturb_steps.append(global_step)
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
-            log.step()
+            log.step()  # appendix: the progress bar
 
             if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
                 save()  # first episode end past each --checkpoint-interval

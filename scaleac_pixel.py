@@ -11,7 +11,6 @@
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
 import importlib.util
-import functools
 import json
 import math
 import os
@@ -852,7 +851,7 @@ class PixelDMCEnv(gym.Env):
 
     def __init__(self, domain: str, task: str, seed: int, action_repeat: int, camera_id: int,
                  max_episode_steps: Optional[int] = None, size: int = FRAME_SIZE):
-        suite = import_suite()
+        from dm_control import suite  # dmc_task imported it, or refused a broken OpenGL
         task_kwargs = {"random": seed}
         self._env = suite.load(domain, task, task_kwargs=task_kwargs)
         if max_episode_steps is not None:  # the limit counts agent steps: action_repeat control steps each
@@ -899,7 +898,7 @@ def make_env(args: Args, seed: int, camera_id: int) -> PixelDMCEnv:
         env = PixelDMCEnv(domain, task, seed, args.action_repeat, camera_id, args.max_episode_steps)
         env.reset(seed=seed)
     except Exception as error:  # ImportError / RuntimeError / GL errors, depending on the backend
-        raise rendering_error(error) from None
+        raise RenderingError(error) from None
     env.action_space.seed(seed)
     return env
 
@@ -917,45 +916,36 @@ class FrameStack:
         self.frames = deque(maxlen=k)
 
     def reset(self, frame: np.ndarray) -> np.ndarray:
-        self.frames.extend([frame] * self.frames.maxlen)
-        return self.observation()
+        self.frames.extend([frame] * (self.frames.maxlen - 1))
+        return self.step(frame)
 
     def step(self, frame: np.ndarray) -> np.ndarray:
         self.frames.append(frame)
-        return self.observation()
-
-    def observation(self) -> np.ndarray:
         return np.concatenate(list(self.frames), axis=0)
 
 
 # -- Input checks: one line naming the flag, before any rendering starts -----------------------
-def rendering_error(error: Exception) -> RuntimeError:
-    first_line = (str(error).strip().splitlines() or [""])[0]
-    return RuntimeError(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
-                        f"({type(error).__name__}: {first_line}); install {RENDER_PACKAGES}")
-
-
-def import_suite():
-    """dm_control's suite; it loads the OpenGL backend on import, so a broken one fails here."""
-    try:
-        from dm_control import suite
-    except (ImportError, RuntimeError, AttributeError, OSError) as error:
-        raise rendering_error(error) from None
-    return suite
+class RenderingError(RuntimeError):
+    def __init__(self, error: Exception):  # no working OpenGL: one line naming the backend and the packages
+        first_line = (str(error).strip().splitlines() or [""])[0]
+        super().__init__(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
+                         f"({type(error).__name__}: {first_line}); install {RENDER_PACKAGES}")
 
 
 def canonical_env_id(env_id: str) -> str:
     """Shimmy's and CleanRL's `dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
-    if env_id.startswith("dm_control/") and env_id.endswith("-v0"):
-        return env_id.removeprefix("dm_control/").removesuffix("-v0")
-    return env_id
+    alias = env_id.startswith("dm_control/") and env_id.endswith("-v0")
+    return env_id.removeprefix("dm_control/").removesuffix("-v0") if alias else env_id
 
 
 def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if "-" not in env_id:
         return None
-    suite = import_suite()
+    try:  # dm_control loads the OpenGL backend on import, so a broken one fails here
+        from dm_control import suite
+    except (ImportError, RuntimeError, AttributeError, OSError) as error:
+        raise RenderingError(error) from None
     domain, task = env_id.split("-", 1)
     return (domain, task) if (domain, task) in suite.ALL_TASKS else None
 
@@ -1098,13 +1088,10 @@ PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
-CONFIG_NAME = "config.json"
-
-
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
     """`config.json` in the run directory: every flag, the suite defaults resolved from them, torch's
     version and the commit; a resume adds the flags that changed (with their old values) to `resumes`."""
-    path = os.path.join(run_dir, CONFIG_NAME)
+    path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
               "commit": git_commit(), "resumes": []}
     if resumed_at is not None and os.path.exists(path):
@@ -1135,11 +1122,9 @@ class RunLog:
 
     def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
         from torch.utils.tensorboard import SummaryWriter
-
         self.run_name, self.track = os.path.basename(run_dir), args.track
         if args.track:
             import wandb
-
             wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                        config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
                        save_code=True)
@@ -1199,13 +1184,11 @@ class RunLog:
                  f"SPS={self.sps(step):g}", with_bar=True)
         if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
             from moviepy import ImageSequenceClip
-
             path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
             os.makedirs(os.path.dirname(path), exist_ok=True)
             ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
             if self.track:
                 import wandb
-
                 wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
         return mean
 
@@ -1367,8 +1350,7 @@ class Checkpoints:
 
     def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
         step = checkpoint["run"]["global_step"]
-        bad = non_finite_parameters(agent.param_groups())
-        if bad:  # never written over the last good checkpoint
+        if bad := non_finite_parameters(agent.param_groups()):  # never written over the last good checkpoint
             raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
@@ -1450,11 +1432,8 @@ def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, wi
     def update_step() -> dict:
         return agent.update(rb, with_actor)
 
-    if args.compile:
-        update_step = torch.compile(update_step)
-    if args.cudagraphs:
-        update_step = CudaGraphed(update_step, key=lambda: rb.version)
-    return update_step
+    update_step = torch.compile(update_step) if args.compile else update_step
+    return CudaGraphed(update_step, key=lambda: rb.version) if args.cudagraphs else update_step
 
 
 class CudaGraphed:
@@ -1486,26 +1465,21 @@ class CudaGraphed:
         return self.out
 
 
-@functools.lru_cache(maxsize=None)  # loaded once: updates_on_the_heap runs every env step
-def glibc():
-    """The C library when it is glibc (Linux), else None."""
-    try:
-        return ctypes.CDLL("libc.so.6")
-    except OSError:
-        return None
-
-
 M_TRIM_THRESHOLD, M_MMAP_THRESHOLD, M_MMAP_MAX = -1, -3, -4  # mallopt's parameter numbers in <malloc.h>
 GLIBC_DEFAULT_MMAP_MAX = 65536
+try:  # loaded once: updates_on_the_heap runs every env step
+    GLIBC = ctypes.CDLL("libc.so.6")
+except OSError:  # not glibc (not Linux): the allocator settings do nothing
+    GLIBC = None
 
 
 def keep_freed_cpu_memory() -> None:
     """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
     thresholds, so every update would page-fault its activations in afresh (docs/benchmarks.md);
     fixed thresholds keep blocks under 32 MB for reuse (bigger ones: updates_on_the_heap). Linux/glibc only."""
-    if glibc() is not None:
-        glibc().mallopt(M_MMAP_THRESHOLD, 32 * 2**20)  # the largest value glibc accepts
-        glibc().mallopt(M_TRIM_THRESHOLD, 2**30)
+    if GLIBC is not None:
+        GLIBC.mallopt(M_MMAP_THRESHOLD, 32 * 2**20)  # the largest value glibc accepts
+        GLIBC.mallopt(M_TRIM_THRESHOLD, 2**30)
 
 
 @contextmanager
@@ -1513,7 +1487,7 @@ def updates_on_the_heap(device):
     """CPU speed: the encoder's activations at batch 256 (40-65 MB) exceed glibc's largest mmap
     threshold, so each update would map and fault them in afresh; while the updates run mmap is
     off and they stay on the heap (replay storage and checkpoint copies are mapped as before)."""
-    libc = glibc() if device.type == "cpu" else None
+    libc = GLIBC if device.type == "cpu" else None
     if libc is not None:
         libc.mallopt(M_MMAP_MAX, 0)
     try:
@@ -1534,12 +1508,8 @@ def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
 if __name__ == "__main__":
     try:
         train(parse_args(sys.argv[1:]))
-    except (FlagError, CheckpointError, NonFiniteError) as error:  # ours: one line (others: a traceback)
+    except (FlagError, CheckpointError, NonFiniteError, RenderingError) as error:  # ours: one line, not a traceback
         sys.exit(f"error: {error}")
-    except RuntimeError as error:
-        if str(error).startswith("headless rendering"):
-            sys.exit(f"error: {error}")
-        raise
     except KeyboardInterrupt as interrupt:  # SIGTERM / SIGINT: the checkpoint is written
         signum = interrupt.args[0] if interrupt.args and isinstance(interrupt.args[0], int) else signal.SIGINT
         print(f"stopped by signal {signum}; resume with --resume", file=sys.stderr)

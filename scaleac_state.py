@@ -19,7 +19,7 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import closing, contextmanager
+from contextlib import closing, contextmanager, suppress
 from dataclasses import dataclass
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
@@ -672,11 +672,10 @@ class DMCEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
 
-    def __init__(self, domain: str, task: str, seed: int, render_mode=None, render_size=480):
+    def __init__(self, domain: str, task: str, seed: int, render_mode=None):
         from dm_control import suite
-
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
-        self.render_mode, self._render_size = render_mode, render_size
+        self.render_mode = render_mode
         self._camera_id = 2 if domain == "quadruped" else 0
         spec = self._env.observation_spec()
         self._obs_keys = list(spec)
@@ -704,9 +703,8 @@ class DMCEnv(gym.Env):
         action = self._act_low + (action + 1.0) * 0.5 * (self._act_high - self._act_low)
         return *self.time_step_to_gym(self._env.step(action)), {}
 
-    def render(self):
-        size = self._render_size
-        return self._env.physics.render(height=size, width=size, camera_id=self._camera_id)
+    def render(self):  # 480 x 480 evaluation videos
+        return self._env.physics.render(height=480, width=480, camera_id=self._camera_id)
 
 
 def configure_rendering(capture_video: bool) -> None:
@@ -732,9 +730,8 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
 # -- Input checks: one line naming the flag, before any environment or network is built --------
 def canonical_env_id(env_id: str) -> str:
     """Shimmy's and CleanRL's `dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
-    if env_id.startswith("dm_control/") and env_id.endswith("-v0"):
-        return env_id.removeprefix("dm_control/").removesuffix("-v0")
-    return env_id
+    alias = env_id.startswith("dm_control/") and env_id.endswith("-v0")
+    return env_id.removeprefix("dm_control/").removesuffix("-v0") if alias else env_id
 
 
 def dmc_task(env_id: str) -> Optional[tuple]:
@@ -742,7 +739,6 @@ def dmc_task(env_id: str) -> Optional[tuple]:
     if env_id in gym.registry or "-" not in env_id:
         return None
     from dm_control import suite
-
     domain, task = env_id.split("-", 1)
     return (domain, task) if (domain, task) in suite.ALL_TASKS else None
 
@@ -887,13 +883,10 @@ PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
-CONFIG_NAME = "config.json"
-
-
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
     """`config.json` in the run directory: every flag, the suite defaults resolved from them, torch's
     version and the commit; a resume adds the flags that changed (with their old values) to `resumes`."""
-    path = os.path.join(run_dir, CONFIG_NAME)
+    path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
               "commit": git_commit(), "resumes": []}
     if resumed_at is not None and os.path.exists(path):
@@ -924,11 +917,9 @@ class RunLog:
 
     def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
         from torch.utils.tensorboard import SummaryWriter
-
         self.run_name, self.track = os.path.basename(run_dir), args.track
         if args.track:
             import wandb
-
             wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
                        config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
                        save_code=True)
@@ -988,13 +979,11 @@ class RunLog:
                  f"SPS={self.sps(step):g}", with_bar=True)
         if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
             from moviepy import ImageSequenceClip
-
             path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
             os.makedirs(os.path.dirname(path), exist_ok=True)
             ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
             if self.track:
                 import wandb
-
                 wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
         return mean
 
@@ -1113,8 +1102,7 @@ class Checkpoints:
 
     def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
         step = checkpoint["run"]["global_step"]
-        bad = non_finite_parameters(agent.param_groups())
-        if bad:  # never written over the last good checkpoint
+        if bad := non_finite_parameters(agent.param_groups()):  # never written over the last good checkpoint
             raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
         log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
@@ -1196,11 +1184,8 @@ def make_update_step(agent: ScaleAC, rb: ReplayBuffer, args: Args, with_actor: b
     def update_step() -> dict:
         return agent.update(rb, with_actor)
 
-    if args.compile:
-        update_step = torch.compile(update_step)
-    if args.cudagraphs:
-        update_step = CudaGraphed(update_step)
-    return update_step
+    update_step = torch.compile(update_step) if args.compile else update_step
+    return CudaGraphed(update_step) if args.cudagraphs else update_step
 
 
 class CudaGraphed:
@@ -1233,13 +1218,11 @@ def keep_freed_cpu_memory() -> None:
     """CPU speed, nothing computed changes: glibc hands freed blocks back to the OS above adaptive
     thresholds, so every update would page-fault its activations in afresh (docs/benchmarks.md);
     fixed thresholds keep blocks under 32 MB for reuse. Linux/glibc only."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
     m_trim_threshold, m_mmap_threshold = -1, -3  # mallopt's parameter numbers in <malloc.h>
-    libc.mallopt(m_mmap_threshold, 32 * 2**20)  # the largest value glibc accepts
-    libc.mallopt(m_trim_threshold, 2**30)
+    with suppress(OSError):  # not glibc: nothing to set
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(m_mmap_threshold, 32 * 2**20)  # the largest value glibc accepts
+        libc.mallopt(m_trim_threshold, 2**30)
 
 
 # -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------

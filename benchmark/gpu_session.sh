@@ -25,7 +25,7 @@
 # 3. strict checks: tests/test_gpu_strict.py (deterministic algorithms without warn_only, two runs
 #    bit for bit, pixels on cartpole-swingup among them, events between graph replays, the buffers'
 #    peak memory, resume across devices);
-# 4. benchmark/update_speed.py on CUDA, the Humanoid and pixel rows;
+# 4. benchmark/update_speed.py on CUDA, the Humanoid and pixel rows (also as logs/rates.json: sweep.py --cost --rates);
 # 5. --compile rows, only with the time left.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -144,7 +144,7 @@ else
     SPEED=(python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 --no-compile
            --only "Humanoid (348, 17) T_theta=20" "Humanoid T_theta=20" "scaleac_pixel N=10 (batch")
 fi
-stage 4_update_speed 75 "${SPEED[@]}"
+stage 4_update_speed 75 "${SPEED[@]}" --rates-out "$LOGS/rates.json"  # for sweep.py --cost --rates (in logs.tar.gz)
 grep -h "^  done (" "$LOGS/4_update_speed.txt" >> "$SUMMARY"  # each row as it ended (a capped stage keeps them)
 
 LEFT=$(( SESSION_S - ($(date +%s) - START) ))

@@ -30,6 +30,7 @@ same update run eagerly (the counter does not see compiled kernels or graph repl
 import argparse
 import contextlib
 import io
+import json
 import multiprocessing
 import os
 import platform
@@ -573,6 +574,31 @@ def print_table(rows, bound, threads):
               f"| {r['disturbed']}/{2 * r['windows']} |")
 
 
+SCRIPT_OF = {"scaleac": "scaleac_state.py", "sac": "sac_rr.py", "pixel": "scaleac_pixel.py"}
+
+
+def write_rates(path: str, rows: list, specs: dict, threads: int) -> None:
+    """The measured rows as a rates file for `benchmark/sweep.py --cost --rates PATH` (the format of
+    benchmark/sweeps/rates_cpu_3d1b7c4.json): our update's critic updates per second, by script,
+    observation size and actor interval; rows that put both sides in one process are left out."""
+    where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"a CPU, {threads} threads"
+    out = []
+    for row in rows:
+        kind, kwargs = specs[row["name"]]
+        if "(one process)" in row["name"]:
+            continue
+        entry = {"script": SCRIPT_OF[kind], "row": row["name"], "policy_update_interval":
+                 kwargs.get("policy_update_interval", 1), "updates_per_s": round(row["fast"], 3)}
+        if "obs_dim" in kwargs:
+            entry["obs_dim"] = kwargs["obs_dim"]
+        out.append(entry)
+    about = (f"python benchmark/update_speed.py {' '.join(sys.argv[1:])} on {where}, torch {torch.__version__}; "
+             "sweep.py --cost takes, of the rows nearest a run, the first listed")
+    with open(path, "w") as f:
+        json.dump({"about": about, "device": f"{where}, one run at a time", "rows": out}, f, indent=1)
+    print(f"wrote {path} ({len(out)} rows)", file=sys.stderr)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (2 = this machine's cores)")
@@ -584,6 +610,7 @@ def main():
     parser.add_argument("--only", nargs="+", metavar="TEXT",
                         help="only the rows whose name contains one of these (e.g. cudagraphs scaleac_pixel); "
                              "the run-throughput and size lines only with `throughput` among them")
+    parser.add_argument("--rates-out", metavar="PATH", help="also write the rows' rates for sweep.py --cost --rates")
     opts = parser.parse_args()
     global DEVICE
     DEVICE = torch.device(opts.device)
@@ -661,6 +688,9 @@ def main():
         rows.append(bench(name, ours, plain, row_windows, row_updates, bound, opts.threads, same_process))
         progress(rows[-1], start)
         pixel = rows[-1] if name == pixel_name else pixel
+        if opts.rates_out:  # after every row: a run cut off keeps the rows it measured
+            specs = {c[0]: (c[1][1], c[1][2]) for c in configs}
+            write_rates(opts.rates_out, rows, specs, opts.threads)
     if opts.only and "throughput" not in opts.only:
         print_table(rows, bound, opts.threads)
         print(f"\n(total {time.time() - start:.0f}s)")

@@ -491,3 +491,27 @@ def test_a_paper_figure_from_a_grid_output(tmp_path, capsys):
     assert titles == [(m, e) for m in spec["metrics"] for e in ["walker-walk", "Hopper-v5"]]
     fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95", columns=3)
     assert len(fig.axes) == 6 and sum(ax.get_visible() for ax in fig.axes) == 4  # 2 rows of 3, two left empty
+
+
+def test_a_benchmark_run_writes_rates_the_cost_reads(tmp_path, monkeypatch):
+    """benchmark/update_speed.py --rates-out (gpu_session.sh's stage 4 uses it): the rows it measured
+    as a rates file that sweep.py --cost takes, so a GPU's rates give a grid's GPU-hours directly."""
+    import update_speed
+
+    monkeypatch.setattr(sys, "argv", ["update_speed.py", "--device", "cuda"])
+    rows = [{"name": "scaleac_state Humanoid (348, 17) T_theta=20", "fast": 900.0},
+            {"name": "scaleac_state Hopper T_theta=20, both sides with keep_freed_cpu_memory (one process)", "fast": 1.0},
+            {"name": "sac_rr Hopper (11, 3)", "fast": 2000.0}]
+    specs = {rows[0]["name"]: ("scaleac", dict(obs_dim=348, act_dim=17, policy_update_interval=20)),
+             rows[1]["name"]: ("scaleac", dict(obs_dim=11, act_dim=3, policy_update_interval=20)),
+             rows[2]["name"]: ("sac", dict(obs_dim=11, act_dim=3))}
+    path = tmp_path / "rates.json"
+    update_speed.write_rates(str(path), rows, specs, threads=1)
+    written = json.loads(path.read_text())
+    assert [r["row"] for r in written["rows"]] == [rows[0]["name"], rows[2]["name"]]  # not the one-process row
+    grid = {"seeds": [1], "parts": [
+        {"methods": ["scaleac"], "env_ids": ["Humanoid-v5"], "replay_ratios": [64], "flags": "--total-timesteps 6000"},
+        {"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "flags": "--total-timesteps 7000"}]}
+    cost = sweep.grid_cost(sweep.expand_grid(grid), str(path))
+    assert cost["hours"] == pytest.approx((1000 * 64 / 900 + 2000 / 2000) / 3600)  # at the measured rows' rates
+    assert cost["updates"] == 1000 * 64 + 2000 and written["device"] in sweep.cost_sentence(cost)

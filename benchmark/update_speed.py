@@ -581,7 +581,7 @@ def write_rates(path: str, rows: list, specs: dict, threads: int) -> None:
     """The measured rows as a rates file for `benchmark/sweep.py --cost --rates PATH` (the format of
     benchmark/sweeps/rates_cpu_3d1b7c4.json): our update's critic updates per second, by script,
     observation size and actor interval; rows that put both sides in one process are left out."""
-    where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"a CPU, {threads} threads"
+    where = torch.cuda.get_device_name(DEVICE) if DEVICE.type == "cuda" else f"a CPU with {threads} torch thread(s)"
     out = []
     for row in rows:
         kind, kwargs = specs[row["name"]]

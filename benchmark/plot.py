@@ -211,6 +211,11 @@ def grid_runs(path: str, runs: list):
     tasks, methods = list(dict.fromkeys(p.env_id for p in points)), list(dict.fromkeys(p.method for p in points))
     mine = sorted((r for r in runs if os.path.basename(r["dir"]) in names),
                   key=lambda r: (tasks.index(r["env_id"]), methods.index(r["method"])))  # panels, legends as the grid
+    seen = [os.path.basename(r["dir"]) for r in mine]
+    twice = sorted({name for name in seen if seen.count(name) > 1})
+    if twice:  # two sweep folders under the paths: their seeds would count twice
+        raise ValueError(f"--grid: {len(twice)} runs found twice under the paths (e.g. {twice[0]}): "
+                         "give one sweep folder")
     return mine, grid.get("plot", {}), {"path": path, "points": len(points), "found": len(mine)}
 
 
@@ -237,20 +242,24 @@ def save(fig, out: str, meta: dict, command: str) -> None:
 
 
 def plot_curves(runs: list, metrics_: list, by: str, aggregate: str, band: str = "range", columns=None,
-                x_label: str = "env steps"):
-    """One panel per (metric, task), `columns` panels to a row (default: one row per metric)."""
+                x_label: str = "env steps", names=None):
+    """One panel per (metric, task): each metric's tasks `columns` to a row (default: all in one);
+    `names` renames curves (a grid's legend); a curve has one colour in every panel."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    groups = group(runs, by)
+    groups = {(env, (names or {}).get(label, label)): members for (env, label), members in group(runs, by).items()}
     reference_labels = {label for (_, label), members in groups.items() if members[0].get("reference")}
+    colours = {label: f"C{i % 10}" for i, label in enumerate(dict.fromkeys(label for _, label in groups))}
     envs = ["all tasks (IQM)"] if aggregate == "iqm" else list(dict.fromkeys(env for env, _ in groups))
-    panels = [(metric, env) for metric in metrics_ for env in envs]
-    columns = columns or len(envs)
-    rows = -(-len(panels) // columns)
+    columns = min(columns or len(envs), len(envs))
+    rows_per_metric = -(-len(envs) // columns)
+    rows = rows_per_metric * len(metrics_)
     fig, axes = plt.subplots(rows, columns, figsize=(4.5 * columns, 3.2 * rows), squeeze=False)
+    panels = {(metric, env): axes[m * rows_per_metric + e // columns][e % columns]
+              for m, metric in enumerate(metrics_) for e, env in enumerate(envs)}
     plotted = {}
     for metric in metrics_:
         if aggregate == "iqm":
@@ -262,13 +271,14 @@ def plot_curves(runs: list, metrics_: list, by: str, aggregate: str, band: str =
                 steps, values = aligned(members, metric)
                 if steps.size:
                     plotted[(metric, env, label)] = (steps, *BANDS[band](values), values.shape[0], values)
-    for ax in axes.flat[len(panels):]:
-        ax.set_visible(False)
-    for ax, (metric, env) in zip(axes.flat, panels):
+    for ax in axes.flat:
+        ax.set_visible(any(ax is used for used in panels.values()))
+    for (metric, env), ax in panels.items():
         for (m, e, label), (steps, mean, low, high, n, seeds) in plotted.items():
             if m == metric and e == env:
                 style = "--" if label in reference_labels else "-"
-                line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})", linestyle=style)
+                line, = ax.plot(steps, mean, label=label if n is None else f"{label} (n={n})", linestyle=style,
+                                color=colours[label])
                 ax.fill_between(steps, low, high, color=line.get_color(), alpha=0.15, linewidth=0)
                 for seed_values in seeds if seeds is not None and band == "range" else []:
                     ax.plot(steps, seed_values, color=line.get_color(), linestyle=style, linewidth=0.6, alpha=0.5)
@@ -403,7 +413,8 @@ def main(argv=None) -> int:
     parser.add_argument("paths", nargs="+", help="run directories, or folders holding them (searched recursively)")
     parser.add_argument("--kind", choices=["curves", "final-vs-rr", "ablation", "sensitivity"], default="curves")
     parser.add_argument("--grid", help="a benchmark/sweeps/paper_*.json grid: only its runs, in its figure's layout "
-                                       "(its `plot` entry: metrics, label, panels per row, x-axis; a 95%% CI band)")
+                                       "(its `plot` entry: metrics, label, columns (panels per row), x, names "
+                                       "(legend names); a 95%% CI band)")
     parser.add_argument("--metric", nargs="+", help="TensorBoard tags (default: eval/episodic_return)")
     parser.add_argument("--band", choices=list(BANDS), help="range: the seeds' min to max (the default); ci95: a 95%% "
                                                              "bootstrap CI of the mean (the default with --grid)")
@@ -423,7 +434,11 @@ def main(argv=None) -> int:
     runs = load_runs(args.paths)
     spec, grid_meta = {}, None
     if args.grid:
-        runs, spec, grid_meta = grid_runs(args.grid, runs)
+        try:
+            runs, spec, grid_meta = grid_runs(args.grid, runs)
+        except ValueError as error:
+            sys.exit(f"error: {error}")
+        print(f"grid {args.grid}: {grid_meta['found']} of its {grid_meta['points']} runs found finished")
     args.metric = args.metric or spec.get("metrics") or ["eval/episodic_return"]
     args.label = args.label or spec.get("label")
     args.band = args.band or ("ci95" if args.grid else "range")
@@ -438,7 +453,6 @@ def main(argv=None) -> int:
     meta = provenance(runs)
     if grid_meta:
         meta["grid"] = grid_meta
-        print(f"grid {args.grid}: {grid_meta['found']} of its {grid_meta['points']} runs found finished")
     if args.reference:
         meta["references"] = args.reference
         runs = runs + [r for path in args.reference for r in load_reference(path)
@@ -447,7 +461,7 @@ def main(argv=None) -> int:
         runs = up_to(runs, args.max_step)
     if args.kind == "curves":
         fig, plotted = plot_curves(runs, args.metric, args.label or default_label(runs), args.aggregate, args.band,
-                                   spec.get("columns"), spec.get("x", "env steps"))
+                                   spec.get("columns"), spec.get("x", "env steps"), spec.get("names"))
         save(fig, args.out, meta, command)
         for metric in args.metric:
             steps = args.table_steps or sorted({int(s[-1]) for (m, _, _), (s, *_) in plotted.items() if m == metric})

@@ -60,6 +60,8 @@ METHODS = {
 CHECKPOINT_NAME = "checkpoint.pt"
 SCALARS_NAME, RUN_INFO_NAME = "scalars.csv", "run.json"
 RUN_INFO_INTERVAL_S = 60.0  # how often a running job adds its wall time to run.json
+CHECKPOINT_WAIT_S = 300  # from SIGTERM to SIGKILL: a pixel checkpoint (replay included) is tens of GB
+MAX_REQUEUES = 1000
 
 
 @dataclass
@@ -95,23 +97,39 @@ class Point:
 
 
 GRID_KEYS = ("methods", "env_ids", "replay_ratios", "seeds", "flags", "env_flags", "variants", "extra_flags")
+FILE_KEYS = ("about", "plot", "parts", "select")  # a grid file's other entries (select: the command line's)
 
 
 def expand_grid(grid: dict) -> list:
     """Every point of a grid {methods, env_ids, replay_ratios, seeds, flags, env_flags, variants}, or of
     its `parts`: sub-grids that take every key they do not give from the grid (flags are added to the
-    grid's), so that each method can run at its own replay ratios and tasks."""
+    grid's), so that each method can run at its own replay ratios and tasks. `select` keeps the
+    points whose method, env id and replay ratio are among the given ones."""
+    unknown = [k for k in grid if k not in GRID_KEYS + FILE_KEYS]
+    if unknown:
+        raise ValueError(f"unknown grid entries {', '.join(unknown)}; known: {', '.join(GRID_KEYS + FILE_KEYS)}")
     if grid.get("parts"):
         top = {k: v for k, v in grid.items() if k in GRID_KEYS}
-        return [point for part in grid["parts"]
-                for point in expand_grid({**top, **part, "flags": split(top.get("flags")) + split(part.get("flags")),
-                                          "env_flags": {**top.get("env_flags", {}), **part.get("env_flags", {})}})]
+        points = []
+        for i, part in enumerate(grid["parts"]):
+            if set(part) - set(GRID_KEYS) or "extra_flags" in part:
+                raise ValueError(f"part {i + 1}: unknown entries {', '.join(sorted(set(part) - set(GRID_KEYS)))}")
+            try:
+                points += expand_grid({**top, **part, "flags": split(top.get("flags")) + split(part.get("flags")),
+                                       "env_flags": {**top.get("env_flags", {}), **part.get("env_flags", {})}})
+            except ValueError as error:
+                raise ValueError(f"part {i + 1}: {error}") from None
+        select = grid.get("select") or {}
+        return [p for p in points if all(getattr(p, key[:-1]) in values for key, values in select.items())]
     unknown = [m for m in grid.get("methods") or [] if m not in METHODS]
     if unknown:
         raise ValueError(f"--methods: unknown {', '.join(unknown)}; known: {', '.join(METHODS)}")
     for key in ("methods", "env_ids", "replay_ratios", "seeds"):
         if not grid.get(key):
             raise ValueError(f"--{key.replace('_', '-')}: give at least one value")
+    fractional = [r for r in grid["replay_ratios"] if float(r) != int(float(r))]
+    if fractional and any(METHODS[m][0] != "scaleac_pixel.py" for m in grid["methods"]):
+        raise ValueError(f"--replay-ratios: {fractional} is not a whole number, which only scaleac_pixel.py takes")
     variants = grid.get("variants") or {"": []}
     env_flags = grid.get("env_flags") or {}  # per task, e.g. its length: {"Hopper-v5": "--total-timesteps 125000"}
     return [Point(method, env_id, float(ratio), int(seed), label, split(v),
@@ -143,7 +161,8 @@ def command(point: Point, out: str, threads: int) -> list:
     run_dir = run_dir_of(out, point)
     if os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):
         resume = ["--resume", os.path.abspath(run_dir)]
-        return [sys.executable, script, *resume, "--no-progress-bar"] + (["--num-threads", str(threads)] if threads else [])
+        threads_flag = ["--num-threads", str(threads)] if threads else []
+        return [sys.executable, script, *resume, "--no-progress-bar", *threads_flag]
     return [sys.executable, script, *point.argv(threads)]
 
 
@@ -176,38 +195,54 @@ def resolved_run(point: Point) -> dict:
         args = module.parse_args(point.argv(0))
     except SystemExit:  # tyro printed its message about the flag above
         raise ValueError(f"{point.name}: {point.script} refused these flags (its message is above)") from None
+    try:  # the script's own checks (env id, ranges, flags together), less those of the machine it runs on
+        resolved = module.validate_args(replace(args, cudagraphs=False, track=False))
+    except module.FlagError as error:
+        raise ValueError(f"{point.name}: {error}") from None
     if point.script == "scaleac_pixel.py":
         ratio = args.adaptive_rr_high if args.adaptive_rr else args.replay_ratio
         return {"learning_steps": args.total_timesteps - args.learning_starts, "replay_ratio": ratio,
                 "policy_update_interval": 1}
-    resolved = module.suite_defaults(args)
     return {"learning_steps": args.total_timesteps - resolved["learning_starts"], "replay_ratio": args.replay_ratio,
             "policy_update_interval": resolved.get("policy_update_interval", args.policy_update_interval)}
 
 
-def update_rate(rates: dict, point: Point, run: dict) -> float:
-    """Critic updates per second of the measured row nearest this point: same script, same actor
-    interval if measured, nearest observation size."""
+def update_rate(rates: dict, point: Point, run: dict) -> tuple:
+    """(critic updates per second, the rows it comes from) for this point: the measured rows of the same
+    script and actor interval (any interval where that one is not measured), the time per update
+    interpolated linearly in the observation size between the two nearest (the nearest outside them)."""
     rows = [r for r in rates["rows"] if r["script"] == point.script]
     if not rows:
         raise ValueError(f"{rates['path']}: no measured update rate for {point.script}")
-    same = [r for r in rows if r.get("policy_update_interval") == run["policy_update_interval"]] or rows
-    obs_dim = OBS_DIM.get(point.env_id, OBS_DIM.get(point.env_id.split("-")[0], 0))
-    return min(same, key=lambda r: abs(r.get("obs_dim", 0) - obs_dim))["updates_per_s"]
+    rows = [r for r in rows if r.get("policy_update_interval") == run["policy_update_interval"]] or rows
+    if point.script == "scaleac_pixel.py" or len(rows) == 1:  # pixels: one size
+        return rows[0]["updates_per_s"], rows[0]["row"]
+    obs_dim = OBS_DIM.get(point.env_id, OBS_DIM.get(point.env_id.split("-")[0]))
+    if obs_dim is None:
+        raise ValueError(f"{point.name}: no observation size for {point.env_id} in sweep.py's OBS_DIM")
+    below = [r for r in rows if r["obs_dim"] <= obs_dim] or [min(rows, key=lambda r: r["obs_dim"])]
+    above = [r for r in rows if r["obs_dim"] >= obs_dim] or [max(rows, key=lambda r: r["obs_dim"])]
+    low, high = max(below, key=lambda r: r["obs_dim"]), min(above, key=lambda r: r["obs_dim"])
+    span = high["obs_dim"] - low["obs_dim"]
+    share = (obs_dim - low["obs_dim"]) / span if span else 0.0
+    seconds = (1 - share) / low["updates_per_s"] + share / high["updates_per_s"]
+    return 1 / seconds, low["row"] if low is high else f"{low['row']} .. {high['row']}"
 
 
 def grid_cost(points: list, rates_path: str = RATES) -> dict:
     """Runs, critic updates and hours of updates (at the rates file's measured rates) of a grid."""
     with open(rates_path) as f:
         rates = {**json.load(f), "path": os.path.relpath(rates_path, ROOT)}
-    updates, hours, seen = [], [], {}
+    updates, hours, seen, used = [], [], {}, set()
     for point in points:
         same = replace(point, seed=0)  # the seeds of a point cost the same: its script parses it once
         run = seen[same.name] = seen.get(same.name) or resolved_run(same)
+        rate, rows = update_rate(rates, point, run)
         updates.append(max(run["learning_steps"], 0) * run["replay_ratio"])
-        hours.append(updates[-1] / update_rate(rates, point, run) / 3600)
+        hours.append(updates[-1] / rate / 3600)
+        used.add(rows)
     return {"runs": len(points), "updates": sum(updates), "hours": sum(hours), "longest_hours": max(hours),
-            "device": rates["device"], "rates": rates["path"]}
+            "device": rates["device"], "rates": rates["path"], "rows": sorted(used)}
 
 
 def cost_cells(cost: dict) -> tuple:
@@ -313,6 +348,8 @@ class RunJob(Checkpointable):
             now = time.time()
             write_run_info(run_dir, self.point, cmd, now - last, returncode == 0, commit)
             last = now
+        if returncode in (128 + signal.SIGTERM, 128 + signal.SIGINT):  # pre-empted or cancelled: it checkpointed
+            return f"{self.point.name}: stopped by signal {returncode - 128}; a requeue or the next sweep resumes it"
         if returncode != 0:
             raise RuntimeError(f"{self.point.name}: {' '.join(cmd[1:3])} exited with {returncode}")
         export_scalars(run_dir)
@@ -325,7 +362,7 @@ class RunJob(Checkpointable):
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signal.SIGTERM)
             try:
-                self.process.wait(timeout=300)
+                self.process.wait(timeout=CHECKPOINT_WAIT_S)
             except subprocess.TimeoutExpired:
                 self.process.kill()
         return DelayedSubmission(RunJob(self.point, self.out, self.threads))
@@ -342,9 +379,12 @@ def make_executor(args):
         executor = submitit.LocalExecutor(folder=folder)
         executor.update_parameters(timeout_min=args.time_min, gpus_per_node=args.gpus)
         return executor
-    executor = submitit.AutoExecutor(folder=folder, cluster="slurm")
+    # a run longer than --time-min is requeued as often as it needs (submitit's default: 3 times)
+    executor = submitit.AutoExecutor(folder=folder, cluster="slurm", slurm_max_num_timeout=MAX_REQUEUES)
     params = dict(timeout_min=args.time_min, cpus_per_task=args.cpus, gpus_per_node=args.gpus, mem_gb=args.mem_gb,
-                  slurm_array_parallelism=args.parallel, name="scaleac-sweep")
+                  slurm_signal_delay_s=CHECKPOINT_WAIT_S, name="scaleac-sweep")
+    if args.parallel:
+        params["slurm_array_parallelism"] = args.parallel
     if args.partition:
         params["slurm_partition"] = args.partition
     executor.update_parameters(**params)
@@ -375,20 +415,24 @@ def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--grid", help="a JSON file {methods, env_ids, replay_ratios, seeds, flags, variants}; "
-                                       "the flags below override its entries (--flags adds to its flags)")
+    parser.add_argument("--grid", help="a JSON file {methods, env_ids, replay_ratios, seeds, flags, env_flags, "
+                                       "variants} or with parts; the flags below override its entries (with parts, "
+                                       "--methods, --env-ids and --replay-ratios select among its points; --flags "
+                                       "adds)")
     parser.add_argument("--methods", nargs="+", help=f"any of: {', '.join(METHODS)}")
     parser.add_argument("--env-ids", nargs="+")
     parser.add_argument("--replay-ratios", nargs="+", type=float)
     parser.add_argument("--seeds", nargs="+", type=int)
-    parser.add_argument("--flags", help="flags every run gets, as one string, e.g. '--total-timesteps 20000'; with "
-                                        "--grid, added after the grid's own (of a flag given twice, the later wins)")
+    parser.add_argument("--flags", help="flags every run gets, as one string after '=', e.g. --flags='--cudagraphs'; "
+                                        "with --grid, added after the grid's own and before a variant's (of a flag "
+                                        "given twice, the later wins). Not part of the run names, and a resumed run "
+                                        "keeps its checkpoint's flags")
     parser.add_argument("--variant", action="append", default=[], metavar="LABEL=FLAGS",
                         help="an extra axis: runs with these flags, named by LABEL (repeatable)")
     parser.add_argument("--out", default="sweep", help="the folder that holds runs/ and submitit/ logs")
     parser.add_argument("--executor", choices=["local", "slurm"], default="local")
-    parser.add_argument("--parallel", type=int, default=max(1, (os.cpu_count() or 1)),
-                        help="runs at once (local) / the job array's parallelism (Slurm)")
+    parser.add_argument("--parallel", type=int, help="runs at once (local; default: this machine's cores) / the job "
+                                                     "array's parallelism (Slurm; default: no limit)")
     parser.add_argument("--threads", type=int, default=None,
                         help="--num-threads of each run (default: 1 locally, --cpus on Slurm; 0 = torch's default)")
     parser.add_argument("--partition", help="Slurm partition")
@@ -396,7 +440,8 @@ def parse_args(argv=None):
     parser.add_argument("--cpus", type=int, default=1, help="CPUs per job (Slurm)")
     parser.add_argument("--gpus", type=int, default=0, help="GPUs per job")
     parser.add_argument("--mem-gb", type=int, default=16, help="memory per job, GB (Slurm)")
-    parser.add_argument("--dry-run", action="store_true", help="print every command, run nothing")
+    parser.add_argument("--dry-run", action="store_true", help="print every command, run nothing (each point "
+                                                               "checked by its script first)")
     parser.add_argument("--cost", action="store_true", help="print the grid's critic updates and hours, run nothing")
     parser.add_argument("--rates", default=RATES, help="measured update rates for --cost (a JSON file like the "
                                                        "default)")
@@ -406,15 +451,24 @@ def parse_args(argv=None):
         with open(args.grid) as f:
             grid = json.load(f)
     for key in ("methods", "env_ids", "replay_ratios", "seeds"):
-        if getattr(args, key) is not None:
+        if getattr(args, key) is None:
+            continue
+        if grid.get("parts") and key != "seeds":  # the parts give their own: the command line selects among them
+            grid.setdefault("select", {})[key] = [float(v) for v in getattr(args, key)] if key == "replay_ratios" \
+                else getattr(args, key)
+        else:
             grid[key] = getattr(args, key)
+            for part in grid.get("parts") or []:
+                part.pop(key, None)
     if args.flags is not None:
         grid["extra_flags" if args.grid else "flags"] = args.flags
     if args.variant:
         grid["variants"] = dict(v.split("=", 1) for v in args.variant)
     if not grid.get("methods") and not grid.get("parts"):
         parser.error(f"--methods (or a --grid file): give at least one of {', '.join(METHODS)}")
-    if args.parallel < 1:
+    if args.parallel is None and args.executor == "local":
+        args.parallel = max(1, os.cpu_count() or 1)
+    if args.parallel is not None and args.parallel < 1:
         parser.error("--parallel must be an integer >= 1")
     if args.threads is None:
         args.threads = 1 if args.executor == "local" else args.cpus
@@ -436,7 +490,8 @@ def main(argv=None) -> int:
             for point in points:  # one line per method and replay ratio
                 parts.setdefault(f"{point.method} RR {point.replay_ratio:g}", []).append(point)
             for label, members in parts.items():
-                print(f"{label}: {cost_sentence(grid_cost(members, args.rates))}")
+                cost = grid_cost(members, args.rates)
+                print(f"{label}: {cost_sentence(cost)}; rates of: {'; '.join(cost['rows'])}")
             print(f"the grid: {cost_sentence(grid_cost(points, args.rates))}")
         except ValueError as error:
             sys.exit(f"error: {error}")

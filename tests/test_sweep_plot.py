@@ -33,7 +33,7 @@ def run_sweep(*argv):
 def test_dry_run_prints_every_command_of_the_grid(tmp_path):
     result = run_sweep("--methods", "scaleac", "redq", "scaleac-no-ras", "--env-ids", "Hopper-v5", "dog-run",
                        "--replay-ratios", "8", "32", "--seeds", "1", "2", "--variant", "a=--shrink-perturb-alpha 0.6",
-                       "--variant", "b=--shrink-perturb-alpha 0.8", "--flags", "--total-timesteps 1000",
+                       "--variant", "b=--shrink-perturb-alpha 0.8", "--flags", "--total-timesteps 12000",
                        "--out", str(tmp_path), "--dry-run")
     assert result.returncode == 0, result.stderr
     commands = [line for line in result.stdout.splitlines() if not line.startswith("#")]
@@ -46,7 +46,7 @@ def test_dry_run_prints_every_command_of_the_grid(tmp_path):
         method, env_id, ratio, seed, variant = name.split("__")
         assert argv[argv.index("--env-id") + 1] == env_id and f"rr{argv[argv.index('--replay-ratio') + 1]}" == ratio
         assert argv[argv.index("--num-threads") + 1] == "1"  # one torch thread per run on this machine
-        assert argv[argv.index("--total-timesteps") + 1] == "1000"
+        assert argv[argv.index("--total-timesteps") + 1] == "12000"
         assert argv[argv.index("--shrink-perturb-alpha") + 1] == {"a": "0.6", "b": "0.8"}[variant]
         script = os.path.basename(argv[1])
         assert script == sweep.METHODS[method][0]
@@ -106,7 +106,7 @@ def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
         time.sleep(0.01)
     requeued = job.checkpoint()  # what submitit calls on SIGUSR2 (pre-emption, time limit)
     thread.join(timeout=120)
-    assert errors and "exited with" in str(errors[0])  # the script stopped on SIGTERM ...
+    assert errors and "stopped by signal 15" in str(errors[0])  # the script stopped on SIGTERM (not a failure) ...
     step = torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"]
     assert 500 <= step < 3000  # ... and checkpointed mid-run
     assert not json.loads((run_dir / "run.json").read_text())["finished"]
@@ -180,7 +180,8 @@ def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypa
     assert sweep.main(argv) == 0
     text = (tmp_path / "submitted.sh").read_text()
     for line in ["#SBATCH --array=0-3%3", "#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1",
-                 "#SBATCH --mem=32GB", "#SBATCH --time=600", "#SBATCH --partition=gpu"]:
+                 "#SBATCH --mem=32GB", "#SBATCH --time=600", "#SBATCH --partition=gpu",
+                 f"#SBATCH --signal=USR2@{sweep.CHECKPOINT_WAIT_S}"]:  # time for a pixel run's big checkpoint
         assert line in text, line
     assert "submitit.core._submit" in text  # each array task unpickles and runs one RunJob
     pickles = list((tmp_path / "out" / "submitit").rglob("*submitted.pkl"))
@@ -390,6 +391,41 @@ def test_grid_parts_give_each_method_its_own_ratios_tasks_and_flags():
     assert points[0].flags == ["--eval-episodes", "5", "--total-timesteps", "125000"]  # the grid's, then the task's
     assert points[2].flags == ["--eval-episodes", "5"]
     assert points[4].flags == ["--eval-episodes", "5", "--total-timesteps", "1000000"]  # and the part's
+    for argv, names in [(["--methods", "scaleac"], ["scaleac__dog-run__rr256__s1", "scaleac__dog-run__rr256__s2"]),
+                        (["--env-ids", "Hopper-v5", "--seeds", "3"], ["sac__Hopper-v5__rr1__s3"]),
+                        (["--replay-ratios", "256", "--seeds", "1"], ["scaleac__dog-run__rr256__s1"])]:
+        selected = sweep.expand_grid(select_from_command_line(grid, argv))  # among the parts' points
+        assert [p.name for p in selected] == names, argv
+    for bad, message in [({**grid, "env_id": ["x"]}, "unknown grid entries env_id"),
+                         ({**grid, "parts": [{"methods": ["sac"], "replay_ratio": [1]}]}, "part 1: unknown entries"),
+                         ({**grid, "parts": [{"methods": ["sac"], "replay_ratios": []}]}, "part 1: --replay-ratios"),
+                         ({**grid, "parts": [{"methods": ["sac"], "replay_ratios": [0.5]}]}, "not a whole number")]:
+        with pytest.raises(ValueError, match=message):
+            sweep.expand_grid(bad)
+
+
+def select_from_command_line(grid, argv):
+    """The grid as sweep.py reads it with these command-line flags."""
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".json", delete=False) as f:
+        json.dump(grid, f)
+    try:
+        return sweep.parse_args(["--grid", f.name, *argv])[1]
+    finally:
+        os.remove(f.name)
+
+
+def test_the_paper_grids_can_share_one_sweep_folder():
+    """Where two paper grids name the same run, its command is the same: one --out for all of them
+    runs it once and each figure plots it."""
+    commands = {}
+    for name in PAPER_GRIDS:
+        for point in sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", name)))):
+            argv = (point.script, tuple(point.argv(0)))
+            assert commands.setdefault(point.name, argv) == argv, f"{point.name} differs in {name}"
+    assert len(commands) < sum(len(sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", n)))))
+                               for n in PAPER_GRIDS)  # some runs are shared
 
 
 def test_command_line_flags_are_added_after_a_grids_own(tmp_path):
@@ -415,6 +451,16 @@ def test_cost_counts_the_updates_each_script_makes():
     assert sweep.grid_cost([dog])["updates"] == 1_000_000 - 10_000  # SR-SAC's 10k on DMC
     rate = next(r["updates_per_s"] for r in rates["rows"] if r["row"] == "scaleac_state Hopper (11, 3) T_theta=20")
     assert sweep.grid_cost([hopper])["hours"] == pytest.approx(120_000 * 64 / rate / 3600)
+    # DMC humanoid (67 observations, actor every update): between the measured Hopper (11) and dog (223) rows
+    humanoid, = sweep.expand_grid({"methods": ["scaleac"], "env_ids": ["humanoid-run"], "replay_ratios": [256],
+                                   "seeds": [1], "flags": "--total-timesteps 20000"})
+    by_row = {r["row"]: r["updates_per_s"] for r in rates["rows"]}
+    share = (67 - 11) / (223 - 11)
+    seconds = (1 - share) / by_row["scaleac_state Hopper (11, 3) T_theta=1"] + share / by_row[
+        "scaleac_state dog (223, 38) T_theta=1"]
+    cost = sweep.grid_cost([humanoid])
+    assert cost["hours"] == pytest.approx(10_000 * 256 * seconds / 3600)
+    assert cost["rows"] == ["scaleac_state Hopper (11, 3) T_theta=1 .. scaleac_state dog (223, 38) T_theta=1"]
     pixel = sweep.expand_grid({"methods": ["adaptive-rr"], "env_ids": ["hopper-hop"], "replay_ratios": [0.5],
                                "seeds": [1], "flags": "--total-timesteps 12000"})
     assert sweep.grid_cost(pixel)["updates"] == (12_000 - 2000) * 2.0  # Adaptive RR at its higher ratio: a bound
@@ -489,8 +535,18 @@ def test_a_paper_figure_from_a_grid_output(tmp_path, capsys):
     fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95")
     titles = [(ax.get_ylabel(), ax.get_title()) for ax in fig.axes if ax.get_visible()]
     assert titles == [(m, e) for m in spec["metrics"] for e in ["walker-walk", "Hopper-v5"]]
-    fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95", columns=3)
-    assert len(fig.axes) == 6 and sum(ax.get_visible() for ax in fig.axes) == 4  # 2 rows of 3, two left empty
+    fig, _ = plot.plot_curves(runs, spec["metrics"], spec["label"], "none", "ci95", columns=1,
+                              names={"sac RR 1": "SAC"})
+    rows = [(ax.get_ylabel(), ax.get_title()) for ax in fig.axes]  # one task a row, each metric's block in turn
+    assert rows == [(m, e) for m in spec["metrics"] for e in ["walker-walk", "Hopper-v5"]]
+    legends = [[t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes]
+    assert all(labels == ["scaleac RR 64 (n=6)", "SAC (n=6)"] for labels in legends)
+    pairs = {(line.get_label(), line.get_color()) for ax in fig.axes for line in ax.get_lines()
+             if "n=6" in line.get_label()}
+    assert len(pairs) == 2  # a curve has one colour in every panel
+    fake_run(tmp_path / "out2", "sac", "Hopper-v5", 1, [1.0, 1.0], ratio=1)  # a second sweep folder with a grid run
+    with pytest.raises(SystemExit, match="found twice under the paths"):
+        plot.main([str(tmp_path / "out"), str(tmp_path / "out2"), "--grid", str(path), "--out", str(out)])
 
 
 def test_a_benchmark_run_writes_rates_the_cost_reads(tmp_path, monkeypatch):
@@ -500,7 +556,7 @@ def test_a_benchmark_run_writes_rates_the_cost_reads(tmp_path, monkeypatch):
 
     monkeypatch.setattr(sys, "argv", ["update_speed.py", "--device", "cuda"])
     rows = [{"name": "scaleac_state Humanoid (348, 17) T_theta=20", "fast": 900.0},
-            {"name": "scaleac_state Hopper T_theta=20, both sides with keep_freed_cpu_memory (one process)", "fast": 1.0},
+            {"name": "scaleac_state Hopper T_theta=20, both sides with glibc defaults (one process)", "fast": 1.0},
             {"name": "sac_rr Hopper (11, 3)", "fast": 2000.0}]
     specs = {rows[0]["name"]: ("scaleac", dict(obs_dim=348, act_dim=17, policy_update_interval=20)),
              rows[1]["name"]: ("scaleac", dict(obs_dim=11, act_dim=3, policy_update_interval=20)),
@@ -515,3 +571,15 @@ def test_a_benchmark_run_writes_rates_the_cost_reads(tmp_path, monkeypatch):
     cost = sweep.grid_cost(sweep.expand_grid(grid), str(path))
     assert cost["hours"] == pytest.approx((1000 * 64 / 900 + 2000 / 2000) / 3600)  # at the measured rows' rates
     assert cost["updates"] == 1000 * 64 + 2000 and written["device"] in sweep.cost_sentence(cost)
+
+
+def test_a_run_stopped_by_a_signal_is_not_a_failed_job(tmp_path, monkeypatch):
+    """Pre-emption or scancel SIGTERMs the script too: it checkpoints and exits 128 + 15; the job
+    reports it stopped (a requeue or the next sweep resumes it) instead of failing."""
+    point, = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1]})
+    monkeypatch.setattr(sweep, "command", lambda *a: [sys.executable, "-c", "import sys; sys.exit(143)"])
+    stopped = sweep.RunJob(point, str(tmp_path), 1)()
+    assert stopped.endswith("stopped by signal 15; a requeue or the next sweep resumes it")
+    monkeypatch.setattr(sweep, "command", lambda *a: [sys.executable, "-c", "import sys; sys.exit(3)"])
+    with pytest.raises(RuntimeError, match="exited with 3"):
+        sweep.RunJob(point, str(tmp_path), 1)()

@@ -464,8 +464,8 @@ class SAC:
         return stats
 
     def logged(self, stats: dict) -> dict:
-        """Logging only: the losses/* of an update's outputs, computed at log steps only (no other update pays for
-        them): the critics' MSEs (their mean is qf_loss, as CleanRL logs it), Q values, entropy."""
+        """Logging only: the losses/* of an update's outputs, computed at log steps (no other update pays
+        for them): the critics' MSEs (their mean is qf_loss, as CleanRL logs it), Q values, entropy."""
         qf_losses, q_values = stats["qf_losses"], stats["q_values"]
         out = {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
                "qf1_values": q_values[0].mean(), "qf2_values": q_values[1].mean(), "alpha": self.alpha}
@@ -611,8 +611,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 log.scalars({"charts/resets": len(reset_steps), "charts/reset_at_update": num_updates}, global_step)
             log.step()  # appendix: the progress bar
 
-            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
-                save()  # first episode end past each --checkpoint-interval
+            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
+                save()
             if stop:  # this step is done and kept: stop
                 raise KeyboardInterrupt(stop[0])
         save()  # the end of a run is always kept

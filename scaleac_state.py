@@ -505,8 +505,8 @@ class ScaleAC:
         return stats
 
     def logged(self, stats: dict) -> dict:
-        """Logging only: the losses/* of an update's outputs, computed at log steps only (no other update pays for
-        them): qf_loss is the critics' mean MSE, q_ensemble_std their spread."""
+        """Logging only: the losses/* of an update's outputs, computed at log steps (no other update pays
+        for them): qf_loss is the critics' mean MSE, q_ensemble_std their spread."""
         q_values = stats["q_values"]
         out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
                "q_ensemble_std": q_values.std(dim=0).mean(), "alpha": self.alpha}
@@ -630,8 +630,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
             log.step()  # appendix: the progress bar
 
-            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a SIGTERM / SIGINT, or the
-                save()  # first episode end past each --checkpoint-interval
+            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
+                save()
             if stop:  # this step is done and kept: stop
                 raise KeyboardInterrupt(stop[0])
         save()  # the end of a run is always kept

@@ -112,8 +112,9 @@ def expand_grid(grid: dict) -> list:
         top = {k: v for k, v in grid.items() if k in GRID_KEYS}
         points = []
         for i, part in enumerate(grid["parts"]):
-            if set(part) - set(GRID_KEYS) or "extra_flags" in part:
-                raise ValueError(f"part {i + 1}: unknown entries {', '.join(sorted(set(part) - set(GRID_KEYS)))}")
+            unknown = sorted(set(part) - (set(GRID_KEYS) - {"extra_flags"}))  # extra_flags: the command line's
+            if unknown:
+                raise ValueError(f"part {i + 1}: unknown entries {', '.join(unknown)}")
             try:
                 points += expand_grid({**top, **part, "flags": split(top.get("flags")) + split(part.get("flags")),
                                        "env_flags": {**top.get("env_flags", {}), **part.get("env_flags", {})}})

@@ -28,11 +28,14 @@ def shrink_perturb_steps(env_id: str, total: int) -> list:
 
 
 def sr_sac_reset_steps(env_id: str, total: int) -> list:
-    """train's bookkeeping: replay_ratio updates at each step after learning_starts, reset_is_due after."""
-    args = sac_rr.Args(env_id=env_id, total_timesteps=total, **SR_SAC)
+    return reset_steps(sac_rr.Args(env_id=env_id, total_timesteps=total, **SR_SAC), total)
+
+
+def reset_steps(args, last_step: int) -> list:
+    """sac_rr.train's bookkeeping: replay_ratio updates at each step after learning_starts, then reset_is_due."""
     resolved = sac_rr.suite_defaults(args)
     since, resets = 0, []
-    for step in range(1, total + 1):
+    for step in range(1, last_step + 1):
         if step > resolved["learning_starts"]:
             since += args.replay_ratio
         if sac_rr.reset_is_due(args, resolved, since, step, first=not resets):

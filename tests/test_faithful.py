@@ -4,6 +4,7 @@ pieces checked where the training loop uses them."""
 import itertools
 import math
 import os
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -15,7 +16,10 @@ import torch.nn.functional as F
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import checkpoints_doc_snippet, fill_pixel_buffer, read_scalars
+from conftest import ROOT, checkpoints_doc_snippet, fill_pixel_buffer, read_scalars
+
+sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+from timeline import reset_steps  # noqa: E402  train's reset bookkeeping, as the timeline figure replays it
 
 SCRIPTS = {"sac_rr": sac_rr, "scaleac_state": sa, "scaleac_pixel": px}
 
@@ -168,19 +172,6 @@ def sr_sac_reset_steps(replay_ratio: int, start_training: int, last_step: int, r
     return resets
 
 
-def our_reset_steps(args, last_step: int) -> list:
-    """train's bookkeeping step by step (updates from learning_starts + 1), with reset_is_due."""
-    resolved = sac_rr.suite_defaults(args)
-    since, resets = 0, []
-    for step in range(1, last_step + 1):
-        if step > resolved["learning_starts"]:
-            since += args.replay_ratio
-        if sac_rr.reset_is_due(args, resolved, since, step, first=not resets):
-            resets.append(step)
-            since = 0
-    return resets
-
-
 @pytest.mark.parametrize("replay_ratio", [8, 16, 32, 64, 128])
 @pytest.mark.parametrize("env_id", ["humanoid-run", "Humanoid-v5"])
 def test_sr_sac_reset_points_equal_the_reference_loops_at_every_ratio_of_its_sweep(replay_ratio, env_id):
@@ -194,7 +185,7 @@ def test_sr_sac_reset_points_equal_the_reference_loops_at_every_ratio_of_its_swe
     dmc = env_id == "humanoid-run"
     expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step,
                                   first_update_step=None if dmc else learning_starts + 1)
-    assert our_reset_steps(args, last_step) == expected and len(expected) >= 3
+    assert reset_steps(args, last_step) == expected and len(expected) >= 3
     if replay_ratio == 128:
         assert expected[:3] == [30_000, 55_000, 80_000]
 
@@ -204,7 +195,7 @@ def test_a_reset_interval_below_the_ratio_keeps_sr_sacs_first_reset():
     a head start counted during the warm-up would reset at 5000, before any update, and skip 10000."""
     args = sac_rr.Args(env_id="humanoid-run", replay_ratio=128, reset_interval=100)
     expected = sr_sac_reset_steps(128, start_training=10_000, last_step=30_000, reset_interval=100)
-    assert our_reset_steps(args, 30_000) == expected == [10_000, 15_000, 20_000, 25_000, 30_000]
+    assert reset_steps(args, 30_000) == expected == [10_000, 15_000, 20_000, 25_000, 30_000]
 
 
 @pytest.mark.parametrize("env_id, loop", [("cartpole-swingup", "SR-SAC's"), ("Hopper-v5", "REDQ's")])

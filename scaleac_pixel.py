@@ -804,7 +804,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
                 shrink_perturb_steps.append(global_step)
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
-            log.step()  # appendix: the progress bar
+            log.progress.update()  # appendix: the progress bar
 
             if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
                 save()
@@ -1196,9 +1196,6 @@ class RunLog:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
         self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
                  f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
-
-    def step(self) -> None:
-        self.progress.update(1)
 
 
 class FrameRunLog(RunLog):

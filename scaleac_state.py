@@ -628,7 +628,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
                     log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
                 shrink_perturb_steps.append(global_step)
                 log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
-            log.step()  # appendix: the progress bar
+            log.progress.update()  # appendix: the progress bar
 
             if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
                 save()
@@ -670,12 +670,9 @@ class DMCEnv(gym.Env):
     actions in [-1, 1] rescaled to the task's bounds; a time-limit end (discount 1) is a truncation,
     an end with discount 0 a termination."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 50}
-
-    def __init__(self, domain: str, task: str, seed: int, render_mode=None):
+    def __init__(self, domain: str, task: str, seed: int):
         from dm_control import suite
         self._env = suite.load(domain, task, task_kwargs={"random": seed})
-        self.render_mode = render_mode
         self._camera_id = 2 if domain == "quadruped" else 0
         spec = self._env.observation_spec()
         self._obs_keys = list(spec)
@@ -719,7 +716,7 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
     if task is None:
         env = gym.make(env_id, render_mode=render_mode, max_episode_steps=max_episode_steps)
     else:
-        env = DMCEnv(*task, seed=seed, render_mode=render_mode)
+        env = DMCEnv(*task, seed=seed)
         env = gym.wrappers.TimeLimit(env, max_episode_steps) if max_episode_steps else env
     require(isinstance(env.action_space, gym.spaces.Box), "--env-id", "a task with a continuous (Box) action space",
             env_id)
@@ -991,9 +988,6 @@ class RunLog:
         minutes, seconds = divmod(int(time.time() - self.started), 60)
         self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
                  f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
-
-    def step(self) -> None:
-        self.progress.update(1)
 
 
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------

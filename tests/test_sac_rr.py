@@ -330,12 +330,12 @@ def test_one_bar_for_the_run_and_sps_from_the_first_learning_step(tmp_path, monk
     bar = log.progress
     assert not bar.disable and not log.lines
     for _ in range(1000):  # the warm-up, within a second
-        log.step()
+        log.progress.update()
     clock[0] += 1.0
     for step in range(1001, 1011):  # ten learning steps of 2 s each
         log.start_clock(step)
         clock[0] += 2.0
-        log.step()
+        log.progress.update()
     assert log.sps(1010) == 0.5 and log.progress is bar and bar.n == 1010
     log.close()
 

@@ -49,25 +49,26 @@ def main() -> None:
         out = sa.train(run, run_dir=os.path.join(work, "run"))
         logged = EventAccumulator(os.path.join(work, "run"), size_guidance={"scalars": 0})
         logged.Reload()
-    sample = out["buffer"].sample(256, torch.Generator().manual_seed(0))  # one fixed sample for every reading
+    tau, actor_interval = run.dormant_tau, sa.suite_defaults(run)["policy_update_interval"]  # 0.01; MuJoCo's 20
+    sample = out["buffer"].sample(run.dormant_batch_size, torch.Generator().manual_seed(0))  # one for every reading
     print(json.dumps({"phase 1": f"{args.steps} env steps at replay ratio {args.replay_ratio}, no S&P",
                       "dormant/critic logged every 500 steps": {e.step: round(e.value, 4)
                                                                 for e in logged.Scalars("dormant/critic")},
-                      "dormant/critic on the fixed sample": round(out["agent"].dormant(sample, 0.01)["dormant/critic"],
+                      "dormant/critic on the fixed sample": round(out["agent"].dormant(sample, tau)["dormant/critic"],
                                                                   4)}))
     curves = {}
     for alpha in args.alphas:
         agent = copy.deepcopy(out["agent"])
         agent.args = sa.Args(**{**vars(agent.args), "shrink_perturb_alpha": alpha})
-        before = agent.dormant(sample, 0.01)["dormant/critic"]
+        before = agent.dormant(sample, tau)["dormant/critic"]
         if alpha < 1.0:
             agent.shrink_perturb("critic")  # Line 19, Eq. (7)
-        readings = [(0, agent.dormant(sample, 0.01)["dormant/critic"])]
+        readings = [(0, agent.dormant(sample, tau)["dormant/critic"])]
         torch.manual_seed(args.seed)  # the same minibatches and noise after every event
         for n in range(1, args.after_updates + 1):
-            agent.update(out["buffer"], with_actor=n % 20 == 0)  # MuJoCo's T_theta = 20
+            agent.update(out["buffer"], with_actor=n % actor_interval == 0)
             if n % args.every == 0:
-                readings.append((n, agent.dormant(sample, 0.01)["dormant/critic"]))
+                readings.append((n, agent.dormant(sample, tau)["dormant/critic"]))
         curves[alpha] = readings
         print(json.dumps({"alpha": alpha, "dormant/critic before": round(before, 4),
                           "right after": round(readings[0][1], 4),
@@ -83,7 +84,7 @@ def main() -> None:
             ax.plot([n for n, _ in readings], [v for _, v in readings], marker="o", ms=3,
                     label="no event" if alpha == 1.0 else f"alpha = {alpha:g}")
         ax.set_xlabel("gradient updates after the event (same replay, no new env steps)")
-        ax.set_ylabel("dormant/critic (tau = 0.01)")
+        ax.set_ylabel(f"dormant/critic (tau = {tau:g})")
         ax.set_title(f"one S&P event after {args.steps} env steps at replay ratio {args.replay_ratio}", fontsize=9)
         ax.legend(fontsize=8)
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

@@ -172,7 +172,7 @@ def command(point: Point, out: str, threads: int) -> list:
 # ---------------------------------------------------------------------------------------------
 RATES = os.path.join(ROOT, "benchmark", "sweeps", "rates_cpu_3d1b7c4.json")
 OBS_DIM = {"Hopper-v5": 11, "Walker2d-v5": 17, "Ant-v5": 105, "Humanoid-v5": 348, "dog": 223, "humanoid": 67,
-           "walker": 24}  # the paper's Tables 1-2 (a DMC task by its domain): picks the nearest measured size
+           "walker": 24}  # the paper's Tables 1-2 (a DMC task by its domain): the rate between measured sizes
 
 
 def load_script(script: str):
@@ -187,9 +187,19 @@ def load_script(script: str):
     return sys.modules[name]
 
 
+RESOLVED = {}  # resolved_run's answers by script and flags: every seed of a point resolves the same
+
+
 def resolved_run(point: Point) -> dict:
     """What a point's flags mean, as its script resolves them: env steps that update, the replay
     ratio (Adaptive RR: its higher one, an upper bound), the actor's update interval."""
+    key = (point.script, tuple(replace(point, seed=0).argv(0)))
+    if key not in RESOLVED:
+        RESOLVED[key] = resolve(point)
+    return RESOLVED[key]
+
+
+def resolve(point: Point) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")  # dm_control names its tasks without a GL context
     module = load_script(point.script)
     try:
@@ -234,10 +244,9 @@ def grid_cost(points: list, rates_path: str = RATES) -> dict:
     """Runs, critic updates and hours of updates (at the rates file's measured rates) of a grid."""
     with open(rates_path) as f:
         rates = {**json.load(f), "path": os.path.relpath(rates_path, ROOT)}
-    updates, hours, seen, used = [], [], {}, set()
+    updates, hours, used = [], [], set()
     for point in points:
-        same = replace(point, seed=0)  # the seeds of a point cost the same: its script parses it once
-        run = seen[same.name] = seen.get(same.name) or resolved_run(same)
+        run = resolved_run(point)
         rate, rows = update_rate(rates, point, run)
         updates.append(max(run["learning_steps"], 0) * run["replay_ratio"])
         hours.append(updates[-1] / rate / 3600)
@@ -499,7 +508,7 @@ def main(argv=None) -> int:
         return 0
     if args.dry_run:
         try:  # each point's flags as its script reads them (once for all seeds): a typo fails here, not on a cluster
-            for point in {replace(p, seed=0).name: p for p in points}.values():
+            for point in points:
                 resolved_run(point)
         except ValueError as error:
             sys.exit(f"error: {error}")

@@ -64,7 +64,8 @@ def main() -> None:
         ax.axvspan(0, learning_starts, color="0.85", label="random warm-up")
         ax.eventplot([events, resets], lineoffsets=[1, 0], linelengths=0.6, linewidths=[0.5, 2.0],
                      colors=["tab:blue", "tab:red"])
-        ax.set_yticks([1, 0], ["ScaleAC S&P\n(every 2,000)", "SR-SAC reset\n(RR 128)"])
+        interval = scaleac_state.Args(env_id=env_id).shrink_perturb_interval
+        ax.set_yticks([1, 0], [f"ScaleAC S&P\n(every {interval:,})", f"SR-SAC reset\n(RR {SR_SAC['replay_ratio']})"])
         ax.set_xlim(0, total)
         ax.set_title(title, fontsize=9, loc="left")
     axes[-1].set_xlabel("env steps")

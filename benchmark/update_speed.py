@@ -682,6 +682,7 @@ def main():
         configs = [c for c in configs if any(text in c[0] for text in opts.only)]
 
     rows, pixel = [], None
+    specs = {c[0]: (c[1][1], c[1][2]) for c in configs}  # each row's kind and sizes, for --rates-out
     start = time.time()
     for name, ours, plain, *rest in configs:
         same_process, (row_windows, row_updates) = bool(rest and rest[0]), rest[1:] or (windows, window_updates)
@@ -689,7 +690,6 @@ def main():
         progress(rows[-1], start)
         pixel = rows[-1] if name == pixel_name else pixel
         if opts.rates_out:  # after every row: a run cut off keeps the rows it measured
-            specs = {c[0]: (c[1][1], c[1][2]) for c in configs}
             write_rates(opts.rates_out, rows, specs, opts.threads)
     if opts.only and "throughput" not in opts.only:
         print_table(rows, bound, opts.threads)

@@ -441,7 +441,7 @@ def test_command_line_flags_are_added_after_a_grids_own(tmp_path):
 
 def test_cost_counts_the_updates_each_script_makes():
     """Critic updates = (env steps - the learning starts the script resolves) x replay ratio; hours at
-    the nearest measured rate of the same script and actor interval."""
+    the measured rates of the same script and actor interval, interpolated in the observation size."""
     rates = json.load(open(sweep.RATES))
     grid = {"seeds": [1], "parts": [
         {"methods": ["scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [64], "flags": "--total-timesteps 125000"},

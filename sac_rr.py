@@ -18,8 +18,8 @@ import signal
 import subprocess
 import sys
 import time
-from contextlib import closing, contextmanager, suppress
-from dataclasses import dataclass
+from contextlib import suppress
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
@@ -36,7 +36,8 @@ SR_SAC_LOG_STD_RANGE = (-10.0, 2.0)  # SR-SAC's log sigma range, reached through
 ORTHOGONAL_GAIN = math.sqrt(2.0)  # SR-SAC's (jaxrl's) default_init scale
 TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
 NUM_CRITICS = 2  # SAC's clipped double Q
-MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
+EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed: seed + this
+MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + this
 
 
 @dataclass
@@ -55,7 +56,7 @@ class Args:
     buffer_size: int = 1_000_000
     """replay buffer capacity (transitions)"""
     batch_size: int = 256
-    """minibatch size of each gradient update"""
+    """minibatch size |B| of each gradient update"""
     learning_starts: Optional[int] = None
     """env steps of uniform random actions before the first update (None: 5000 on MuJoCo, 10000 on DMC)"""
     gamma: float = 0.99
@@ -67,7 +68,7 @@ class Args:
     policy_lr: float = 3e-4
     """Adam learning rate of the actor"""
     alpha_lr: float = 3e-4
-    """Adam learning rate of the temperature"""
+    """Adam learning rate of the temperature beta"""
     hidden_dim: int = 256
     """width of the two hidden layers of actor and critics"""
     autotune: bool = True
@@ -75,7 +76,7 @@ class Args:
     init_temperature: float = 1.0
     """initial temperature beta (kept fixed with --no-autotune)"""
     target_entropy: Optional[float] = None
-    """entropy target of the temperature loss (None: REDQ's MBPO values on MuJoCo, -|A|/2 on DMC)"""
+    """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
     actor_q: Literal["auto", "mean", "min"] = "auto"
     """critics' value in Eq. (2)'s actor loss: mean (REDQ's code), min (SR-SAC's); auto: mean on MuJoCo, min on DMC"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
@@ -138,8 +139,10 @@ class Args:
     tf32: bool = False
     """TF32 matmuls and convolutions on CUDA (faster on Ampere and later, 10-bit mantissas); off: full FP32"""
 
-    def __post_init__(self):
-        self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
+    def __post_init__(self):  # Shimmy's and CleanRL's spelling of a DMC task: dm_control/hopper-hop-v0 is hopper-hop
+        if self.env_id.startswith("dm_control/") and self.env_id.endswith("-v0"):
+            self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
+
 
 # ---------------------------------------------------------------------------------------------
 # Suite defaults: the settings of the codebase the paper ran each suite on (the paper's App. B)
@@ -148,15 +151,19 @@ class Args:
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
 
 
-def suite_defaults(args: Args) -> dict:
-    """The settings of the codebase the paper ran each suite on, resolved from the env id (explicit
-    flags win): MuJoCo on REDQ's code, DMC on SR-SAC's (Appendix B)."""
-    is_dmc = dmc_task(args.env_id) is not None
-    learning_starts = args.learning_starts if args.learning_starts is not None else (10_000 if is_dmc else 5000)
-    network_style = args.network_style if args.network_style != "auto" else ("sr-sac" if is_dmc else "redq")
-    actor_q = args.actor_q if args.actor_q != "auto" else ("min" if is_dmc else "mean")
-    return {"suite": "dmc" if is_dmc else "mujoco", "learning_starts": learning_starts, "network_style": network_style,
-            "actor_q": actor_q}
+def is_dmc(env_id: str) -> bool:  # once the input checks passed, an id is a Gymnasium one or a DMC task
+    return env_id not in gym.registry
+
+
+def suite_defaults(args: Args) -> Args:
+    """The Args a run uses: where a flag is None or auto, the setting of the codebase the paper ran the
+    suite on (MuJoCo: REDQ's, DMC: SR-SAC's; Appendix B)."""
+    dmc = is_dmc(args.env_id)
+    return replace(
+        args,
+        learning_starts=args.learning_starts if args.learning_starts is not None else (10_000 if dmc else 5000),
+        network_style=args.network_style if args.network_style != "auto" else ("sr-sac" if dmc else "redq"),
+        actor_q=args.actor_q if args.actor_q != "auto" else ("min" if dmc else "mean"))
 
 
 def resolve_target_entropy(args: Args, act_dim: int) -> float:
@@ -164,7 +171,7 @@ def resolve_target_entropy(args: Args, act_dim: int) -> float:
     REDQ's MBPO values on MuJoCo (-|A| where it has none) and SR-SAC's -|A|/2 on DMC."""
     if args.target_entropy is not None:
         return args.target_entropy
-    if dmc_task(args.env_id) is not None:
+    if is_dmc(args.env_id):
         return -act_dim / 2.0  # SR-SAC's DMC setting
     return MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
 
@@ -288,6 +295,7 @@ class Actor(nn.Module):
 # Replay buffer: preallocated tensors on the training device, so sampling is one gather per field
 # ---------------------------------------------------------------------------------------------
 RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
+BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
 
 
 def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
@@ -338,6 +346,20 @@ class ReplayBuffer:
             "terminations": self.terminations[idx],
         }
 
+    def state_dict(self) -> dict:
+        """The filled part only, copied straight to the host (a checkpoint)."""
+        return {"ptr": self.ptr, "size": self.size, "capacity": self.capacity,
+                **{k: getattr(self, k)[: self.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        """The checkpoint's rows, where they were. A longer run has a larger capacity (never one smaller
+        than the rows: the resume checks); a ring wraps only at --buffer-size, which a resume keeps."""
+        for k in BUFFER_FIELDS:
+            getattr(self, k)[: state["size"]] = state[k]
+        self.size = state["size"]
+        self.ptr = state["ptr"] if state["capacity"] == self.capacity else self.size % self.capacity
+        self.size_tensor.fill_(self.size)
+
 
 # ---------------------------------------------------------------------------------------------
 # Dormant neurons, Definition 1 / Eq. (5)
@@ -368,49 +390,51 @@ def dormant_ratios(activations: list, tau: float):
 # ---------------------------------------------------------------------------------------------
 # SAC
 # ---------------------------------------------------------------------------------------------
+@torch.no_grad()
+def zero_optimizer_state_(optimizer: torch.optim.Optimizer) -> None:
+    """Adam's moments and step counts back to zero, the state of a fresh Adam."""
+    for state in optimizer.state.values():
+        for value in state.values():
+            if torch.is_tensor(value):
+                value.zero_()
+
+
 class SAC:
-    """Actor, twin critics, target critics, temperature and their optimizers.
+    """SAC's actor, two critics, two target critics and temperature, plus the stored initial
+    parameters that an SR-SAC reset returns to (SR-SAC rebuilds from the same seed)."""
 
-    `initial_params` keeps the parameters as built, so that an SR-SAC reset returns to exactly
-    the same initialisation (SR-SAC rebuilds from the same seed)."""
+    STATEFUL = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer", "alpha_optimizer")  # state_dict's
 
-    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device,
-                 target_entropy: Optional[float] = None, network_style: str = "redq", actor_q: str = "mean"):
-        self.args, self.device, self.actor_q = args, device, actor_q
-        self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, network_style).to(device)
-        self.qf = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
-        self.qf_target = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, network_style).to(device)
+    def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device):
+        self.args, self.device = args, device
+        style = args.network_style
+        self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, style).to(device)
+        self.qf = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, style).to(device)
+        self.qf_target = EnsembleCritic(NUM_CRITICS, obs_dim, act_dim, args.hidden_dim, style).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
-        self.target_entropy = -float(act_dim) if target_entropy is None else target_entropy  # SAC's -|A| if not given
-        # one Adam per network over stacked weights: Adam is elementwise, so this equals one Adam per critic;
-        # speed: fused, one kernel per step instead of a dozen passes over the weights; capturable for
-        # --cudagraphs (appendix). Neither changes what Adam computes.
+        # one Adam over the stacked critic weights: Adam is elementwise, so this equals N Adams. Fused runs
+        # one kernel per step instead of a dozen passes over the weights, and --cudagraphs needs capturable;
+        # neither changes what Adam computes.
         adam = dict(fused=True, capturable=args.cudagraphs)
         self.q_optimizer = torch.optim.Adam(self.qf.parameters(), lr=args.q_lr, **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr, **adam)
         self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.alpha_lr, **adam)
-        self.initial_params = {name: [p.detach().clone() for p in ps] for name, ps in self.param_groups().items()}
+        # every parameter as built, which a reset restores
+        self.initial_params = {name: [p.detach().clone() for p in params]
+                               for name, params in self.param_groups().items()}
 
-    def param_groups(self) -> dict:  # for the appendix's non-finite guard: every parameter, by network
-        return {
-            "actor": list(self.actor.parameters()),
-            "qf": list(self.qf.parameters()),
-            "qf_target": list(self.qf_target.parameters()),
-            "log_alpha": [self.log_alpha],
-        }
-
-    def optimizers(self) -> list:
-        return [self.q_optimizer, self.actor_optimizer, self.alpha_optimizer]
+    def param_groups(self) -> dict:  # every parameter, by network
+        return {"actor": list(self.actor.parameters()), "qf": list(self.qf.parameters()),
+                "qf_target": list(self.qf_target.parameters()), "log_alpha": [self.log_alpha]}
 
     @property
     def alpha(self) -> torch.Tensor:
         return self.log_alpha.detach().exp()
 
     def critic_target(self, data: dict, noise=None) -> torch.Tensor:
-        """Eq. (1) with N = M = 2: y = r + gamma (1 - terminated) (min_i Qbar_i(s', a~') - beta log pi(a~'|s')),
-        a~' ~ pi(.|s')."""
+        """Eq. (1) with N = M = 2: y = r + gamma (1 - terminated) (min_i Qbar_i(s', a~') - beta log pi(a~'|s'))."""
         with torch.no_grad():
             next_action, next_log_prob = self.actor.sample(data["next_obs"], noise)
             next_q = self.qf_target(data["next_obs"], next_action).min(dim=0).values
@@ -418,79 +442,66 @@ class SAC:
             return data["rewards"] + self.args.gamma * (1.0 - data["terminations"]) * soft_value
 
     def update_critic(self, data: dict, noise=None) -> dict:
+        """Both critics regress onto the same y, in one backward pass; qf_loss is their mean MSE (as CleanRL's)."""
         target = self.critic_target(data, noise)
         q_values = self.qf(data["obs"], data["actions"])  # [2, B]
-        # each critic's MSE to the y of Eq. (1); their sum is minimised (gradients as if each had its own loss)
-        qf_losses = (q_values - target).pow(2).mean(dim=1)  # [2]
+        # each critic's MSE, summed over critics: each gets exactly its own gradient
+        qf_losses = (q_values - target).pow(2).mean(dim=1)
         self.q_optimizer.zero_grad(set_to_none=True)
         qf_losses.sum().backward()
         self.q_optimizer.step()
-        return {"qf_losses": qf_losses.detach(), "q_values": q_values.detach()}  # summarised by `logged`
+        qf_losses, q_values = qf_losses.detach(), q_values.detach()
+        return {"losses/qf_loss": qf_losses.mean(), "losses/qf1_loss": qf_losses[0], "losses/qf2_loss": qf_losses[1],
+                "losses/qf1_values": q_values[0].mean(), "losses/qf2_values": q_values[1].mean()}
 
     @torch.no_grad()
     def update_target(self) -> None:
-        # target <- rho * target + (1 - rho) * online, one fused op over all tensors
+        """phi_bar_i <- rho phi_bar_i + (1 - rho) phi_i, one fused op over the stacked weights."""
         torch._foreach_lerp_(list(self.qf_target.parameters()), list(self.qf.parameters()), 1.0 - self.args.rho)
 
     def update_actor(self, data: dict, noise=None) -> dict:
         """Eq. (2): descend beta log pi(a~|s) - Q(s, a~), Q the mean of the two critics (REDQ's code)
         or their min (SR-SAC's); then the temperature."""
-        # critics frozen: no weight gradients are computed for them in the actor's backward pass
-        self.qf.requires_grad_(False)
+        self.qf.requires_grad_(False)  # critics frozen: their weight gradients are never computed here
         action, log_prob = self.actor.sample(data["obs"], noise)
         q_values = self.qf(data["obs"], action)  # [2, B]
-        q = q_values.mean(dim=0) if self.actor_q == "mean" else q_values.min(dim=0).values
+        q = q_values.mean(dim=0) if self.args.actor_q == "mean" else q_values.min(dim=0).values
         actor_loss = (self.alpha * log_prob - q).mean()
         self.actor_optimizer.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_optimizer.step()
         self.qf.requires_grad_(True)
-        stats = {"actor_loss": actor_loss.detach(), "log_prob": log_prob.detach()}
+        stats = {"losses/actor_loss": actor_loss.detach(), "losses/entropy": -log_prob.detach().mean()}
         if self.args.autotune:
-            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+            alpha_loss = -(self.log_alpha * (log_prob.detach() + self.args.target_entropy)).mean()
             self.alpha_optimizer.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_optimizer.step()
-            stats["alpha_loss"] = alpha_loss.detach()
+            stats["losses/alpha_loss"] = alpha_loss.detach()
         return stats
 
-    def update(self, rb: "ReplayBuffer", with_actor: bool = True) -> dict:
-        """One gradient update: a minibatch, critics, targets, then (`with_actor`) actor and temperature."""
+    def update(self, rb: "ReplayBuffer", with_actor: bool) -> dict:
+        """One gradient update: a minibatch, the critics, their targets, and the actor and temperature when
+        `with_actor`. Returns its losses under their TensorBoard tags."""
         data = rb.sample(self.args.batch_size)
         stats = self.update_critic(data)
         self.update_target()
         if with_actor:
             stats.update(self.update_actor(data))
-        return stats
-
-    def logged(self, stats: dict) -> dict:
-        """Logging only: the losses/* of an update's outputs, computed at log steps (no other update pays
-        for them): the critics' MSEs (their mean is qf_loss, as CleanRL logs it), Q values, entropy."""
-        qf_losses, q_values = stats["qf_losses"], stats["q_values"]
-        out = {"qf_loss": qf_losses.mean(), "qf1_loss": qf_losses[0], "qf2_loss": qf_losses[1],
-               "qf1_values": q_values[0].mean(), "qf2_values": q_values[1].mean(), "alpha": self.alpha}
-        if "log_prob" in stats:
-            out.update(actor_loss=stats["actor_loss"], entropy=-stats["log_prob"].mean())
-        if "alpha_loss" in stats:
-            out["alpha_loss"] = stats["alpha_loss"]
-        return out
+        return {**stats, "losses/alpha": self.alpha}
 
     @torch.no_grad()
     def reset(self) -> None:
-        """SR-SAC full reset: every parameter back to its stored initial value, every optimizer
-        moment and step count back to zero (Adam's initial state); the replay buffer stays."""
+        """SR-SAC's full reset: every parameter back to its initial value, every optimizer moment and
+        step count back to zero (a fresh Adam's state); the replay buffer stays."""
         for name, params in self.param_groups().items():
-            for param, initial in zip(params, self.initial_params[name]):
-                param.copy_(initial)
-        for optimizer in self.optimizers():
-            for state in optimizer.state.values():
-                for value in state.values():
-                    if torch.is_tensor(value):
-                        value.zero_()
+            torch._foreach_copy_(params, self.initial_params[name])
+        for optimizer in (self.q_optimizer, self.actor_optimizer, self.alpha_optimizer):
+            zero_optimizer_state_(optimizer)
 
     @torch.no_grad()
     def dormant(self, data: dict, tau: float) -> dict:
-        """Dormant fractions of the critics (pooled) and the actor, and per hidden layer."""
+        """Dormant fractions of the critics (all N pooled) and the actor, and per hidden layer."""
         critic, critic_layers = dormant_ratios(self.qf.hidden_activations(data["obs"], data["actions"]), tau)
         actor, actor_layers = dormant_ratios(self.actor.hidden_activations(data["obs"]), tau)
         out = {"dormant/critic": critic, "dormant/actor": actor}
@@ -498,25 +509,37 @@ class SAC:
         out.update({f"dormant/actor_layer{i + 1}": v for i, v in enumerate(actor_layers)})
         return out
 
+    def state_dict(self) -> dict:
+        """All a resume needs of the agent: networks, optimizers, the temperature and the initial parameters."""
+        return {**{name: getattr(self, name).state_dict() for name in self.STATEFUL},
+                "log_alpha": self.log_alpha.detach().clone(), "initial_params": self.initial_params}
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        for name in self.STATEFUL:
+            getattr(self, name).load_state_dict(state[name])
+        self.log_alpha.copy_(state["log_alpha"])
+        for name, tensors in self.initial_params.items():
+            torch._foreach_copy_(tensors, state["initial_params"][name])
+
+
 
 # ---------------------------------------------------------------------------------------------
 # SR-SAC's reset schedule
 # ---------------------------------------------------------------------------------------------
-def reset_is_due(args: Args, resolved: dict, updates_since_reset: int, global_step: int, first: bool) -> bool:
-    """SR-SAC's schedule (its train_parallel.py): at the first check point (every
-    `reset_check_interval` env steps, its evaluation interval) at which more than `reset_interval`
-    updates have passed since the last reset; the count then restarts. Before the `first` reset on
-    DMC, where SR-SAC's own loop is the reference, its count holds one env step of updates more than
-    ours (it updates from its step `learning_starts`, we from the step after: a head start); on
-    MuJoCo the paper ran SR-SAC in REDQ's loop, which updates from the same step as ours. With
-    `reset_check_interval` 0: at the end of every env step whose updates reached the next multiple
-    of `reset_interval`."""
+def reset_is_due(args: Args, updates_since_reset: int, global_step: int, first: bool) -> bool:
+    """SR-SAC's schedule (its train_parallel.py): at the first check point (every `reset_check_interval`
+    env steps, its evaluation interval) at which more than `reset_interval` updates have passed since the
+    last reset; the count then restarts. Before the `first` reset on DMC, where SR-SAC's own loop is the
+    reference, its count holds one env step of updates more than ours (it updates from its step
+    `learning_starts`, we from the step after: a head start); on MuJoCo the paper ran SR-SAC in REDQ's
+    loop, which updates from the same step as ours. With `reset_check_interval` 0: at the end of every
+    env step whose updates reached the next multiple of `reset_interval`."""
     if not args.reset_interval:
         return False
     if args.reset_check_interval == 0:
         return updates_since_reset >= args.reset_interval
-    learning_starts = resolved["learning_starts"]
-    head_start = resolved["suite"] == "dmc" and first and 0 < learning_starts <= global_step
+    head_start = is_dmc(args.env_id) and first and 0 < args.learning_starts <= global_step
     count = updates_since_reset + (args.replay_ratio if head_start else 0)
     return count > args.reset_interval and global_step % args.reset_check_interval == 0
 
@@ -524,104 +547,90 @@ def reset_is_due(args: Args, resolved: dict, updates_since_reset: int, global_st
 # ---------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------
-def train(args: Args, run_dir: Optional[str] = None) -> dict:
-    """Runs (or resumes) one training run. Returns the agent, buffer and counters (used by the tests)."""
-    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir)  # appendix: checks, resume, seeds
-    env = make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps)
-    eval_env = make_env(args.env_id, args.seed + 10_000, args.capture_video, args.max_episode_steps)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    resolved["target_entropy"] = resolve_target_entropy(args, act_dim)
-    learning_starts = resolved["learning_starts"]
-    agent = SAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device, resolved["target_entropy"],
-                resolved["network_style"], resolved["actor_q"])
-    rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
-    action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
-    # measurements draw their replay samples from their own generator: measuring never changes the run
-    measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)  # on the CPU: resumable anywhere
-    counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
-    global_step = counters.get("global_step", 0)
-    num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
-    updates_since_reset, last_eval = counters.get("updates_since_reset", 0), counters.get("last_eval", float("nan"))
-    reset_steps, reset_at_updates = counters.get("reset_steps", []), counters.get("reset_at_updates", [])
-    critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = RunLog(args, run_dir, resolved, resumed_at=global_step if checkpoint else None)  # appendix: logging
-    checkpoints = Checkpoints(args, run_dir, global_step)  # appendix: when and where checkpoints go
+@dataclass
+class Progress:
+    """The loop's counters: what a checkpoint keeps beside the agent, the buffer and the generators."""
+    global_step: int = 0
+    critic_updates: int = 0
+    actor_updates: int = 0
+    updates_since_reset: int = 0
+    reset_steps: list = field(default_factory=list)
+    reset_at_updates: list = field(default_factory=list)
+    last_eval: float = math.nan
 
-    def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
-        checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
-                          "rng": rng_states(env, measure_rng, device),
-                          "run": dict(global_step=global_step, num_updates=num_updates, actor_updates=actor_updates,
-                                      updates_since_reset=updates_since_reset, reset_at_updates=reset_at_updates,
-                                      reset_steps=reset_steps, last_eval=last_eval)}, agent, log)
 
-    with closing(log), stop_signals() as stop, closing(env), closing(eval_env):
+def train(args: Args, run_dir: Optional[str] = None) -> int:
+    """Runs (or resumes) one training run. Returns 0 at its end, or the signal that stopped it
+    (SIGTERM, SIGINT, SIGUSR2) once this step's checkpoint is written."""
+    with Run(args, run_dir) as run:  # appendix: input checks, resume, run directory, seeds, environments, logs
+        args, (env, eval_env) = run.args, run.envs  # args: every suite default resolved (suite_defaults)
+        device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        agent = SAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device)
+        rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
+        action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
+        # the measurements draw their samples from their own generator, so measuring never changes the run
+        measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)
+        progress = run.restore(Progress(), agent=agent, buffer=rb, measure_rng=measure_rng)  # on --resume
+        update = make_update_step(agent, rb, args)  # agent.update, compiled or graphed with --compile / --cudagraphs
+
         needs_reset = True
-        for global_step in range(global_step + 1, args.total_timesteps + 1):
-            if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
+        for global_step in range(progress.global_step + 1, args.total_timesteps + 1):  # Line 2: t = global_step
+            progress.global_step = global_step
+            if needs_reset:  # the env resets at the start of a step, so a checkpoint never holds a half-done one
                 obs, _ = env.reset(seed=args.seed if global_step == 1 else None)
                 episodic_return, episodic_length, needs_reset = 0.0, 0, False
-            # Act: uniform random during warm-up, then a~ ~ pi(.|s)
-            action = env.action_space.sample() if global_step <= learning_starts else agent.actor.act(obs)
+            # Line 3: a_t ~ pi_theta(.|s_t) (uniform random during warm-up)
+            action = env.action_space.sample() if global_step <= args.learning_starts else agent.actor.act(obs)
             next_obs, reward, terminated, truncated, _ = env.step(action)
             episodic_return, episodic_length = episodic_return + float(reward), episodic_length + 1
-            # s' is the real next state even at a time-limit end: truncation bootstraps, termination does not
+            # Line 4: D <- D u {(s_t, a_t, r_t, s_t+1)}; s' is the real next state even at a time-limit end
             rb.add(obs, (action - action_bias) / action_scale, reward, next_obs, terminated)
             obs, needs_reset = next_obs, terminated or truncated
             if needs_reset:
-                log.episode(episodic_return, episodic_length, global_step)
+                run.log({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length},
+                        global_step)
 
-            # Learn: replay_ratio critic updates; the actor and temperature on every policy_update_interval-th
-            # and on the last one (REDQ's policy delay)
-            if global_step > learning_starts:
-                log.start_clock(global_step)  # appendix: SPS from the first learning step
-                for n in range(1, args.replay_ratio + 1):
-                    if n % args.policy_update_interval == 0 or n == args.replay_ratio:
-                        stats = critic_and_actor_step()
-                        actor_updates += 1
-                    else:
-                        stats = critic_step()
-                num_updates += args.replay_ratio
-                updates_since_reset += args.replay_ratio
-                check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
-                if global_step % args.log_interval == 0:
-                    log.losses(agent.logged(stats), global_step, gradient_updates=num_updates,
-                               actor_updates=actor_updates)
+            if global_step > args.learning_starts:
+                for n_rr in range(1, args.replay_ratio + 1):  # Line 5
+                    with_actor = n_rr % args.policy_update_interval == 0 or n_rr == args.replay_ratio  # Line 14
+                    stats = update(with_actor)  # Lines 6-12, and Line 15 with the actor
+                    progress.actor_updates += int(with_actor)
+                progress.critic_updates += args.replay_ratio
+                progress.updates_since_reset += args.replay_ratio
+                run.after_updates(stats)  # appendix: a non-finite loss stops the run; losses every --log-interval
 
-            # measurements see the agent as trained up to this step: before a reset that falls on it
+            # the measurements see the agent as trained up to step t, before a reset that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                data = rb.sample(args.dormant_batch_size, measure_rng)
-                log.scalars(agent.dormant(data, args.dormant_tau), global_step)
+                run.log(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
-                frames = [] if args.capture_video else None  # the first episode, for --capture-video
-                last_eval = log.evaluation(evaluate(agent.actor, eval_env, args.eval_episodes,
-                                                    args.seed + 10_000 + global_step, frames), global_step, frames)
+                frames = [] if args.capture_video else None  # the first episode's, for --capture-video
+                seed = args.seed + EVAL_SEED_OFFSET + global_step  # each evaluation's own episodes
+                returns = evaluate(agent.actor, eval_env, args.eval_episodes, seed, frames)
+                progress.last_eval = float(np.mean(returns))
+                run.log({"eval/episodic_return": progress.last_eval,
+                         "eval/episodic_return_std": float(np.std(returns))}, global_step, video=frames)
 
             # SR-SAC: the full reset, after this step's measurements (as SR-SAC's code evaluates first)
-            if reset_is_due(args, resolved, updates_since_reset, global_step, first=not reset_steps):
+            if reset_is_due(args, progress.updates_since_reset, global_step, first=not progress.reset_steps):
+                # the dormant ratio just before and after, on the same samples: the drop the reset causes
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
-                if data is not None:
-                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_reset")
+                before = agent.dormant(data, args.dormant_tau) if data else {}
                 agent.reset()
-                if data is not None:  # the same samples: the drop the reset causes
-                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_reset")
+                after = agent.dormant(data, args.dormant_tau) if data else {}
                 # the official count restarts at 0; the exact schedule keeps the updates past the multiple
-                updates_since_reset = updates_since_reset % args.reset_interval if not args.reset_check_interval else 0
-                reset_steps.append(global_step)
-                reset_at_updates.append(num_updates)
-                log.scalars({"charts/resets": len(reset_steps), "charts/reset_at_update": num_updates}, global_step)
-            log.progress.update()  # appendix: the progress bar
+                progress.updates_since_reset = progress.updates_since_reset % args.reset_interval \
+                    if not args.reset_check_interval else 0
+                progress.reset_steps.append(global_step)
+                progress.reset_at_updates.append(progress.critic_updates)
+                run.log({**{f"{k}_before_reset": v for k, v in before.items()},
+                         **{f"{k}_after_reset": v for k, v in after.items()},
+                         "charts/resets": len(progress.reset_steps), "charts/reset_at_update": progress.critic_updates},
+                        global_step)
 
-            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
-                save()
-            if stop:  # this step is done and kept: stop
-                raise KeyboardInterrupt(stop[0])
-        save()  # the end of a run is always kept
-        if args.save_model:
-            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_dim, act_dim)
-        log.finish(global_step, last_eval)
-    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
-            "num_resets": len(reset_steps), "reset_at_updates": reset_at_updates, "reset_steps": reset_steps,
-            "resolved": resolved, "run_dir": run_dir, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
+            if stopped_by := run.end_step(episode_done=needs_reset):  # appendix: the bar; a checkpoint when due
+                return stopped_by  # a stop signal came: this step is done and kept
+    return 0  # leaving the `with` block wrote the final checkpoint (and --save-model's file)
 
 
 def evaluate(actor: Actor, env, num_episodes: int, seed: int, frames: Optional[list] = None) -> list:
@@ -706,12 +715,6 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
 
 
 # -- Input checks: one line naming the flag, before any environment or network is built --------
-def canonical_env_id(env_id: str) -> str:
-    """Shimmy's and CleanRL's `dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
-    alias = env_id.startswith("dm_control/") and env_id.endswith("-v0")
-    return env_id.removeprefix("dm_control/").removesuffix("-v0") if alias else env_id
-
-
 def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if env_id in gym.registry or "-" not in env_id:
@@ -737,11 +740,12 @@ def parse_args(argv: list) -> Args:
 
 
 FLAG_RULES = [  # what each numeric flag must be
-    ("an integer >= 1", lambda v: v >= 1, ["replay_ratio", "policy_update_interval", "total_timesteps", "batch_size",
-                                           "buffer_size", "hidden_dim", "eval_episodes", "log_interval",
-                                           "max_episode_steps"]),
-    ("an integer >= 0", lambda v: v >= 0, ["learning_starts", "reset_interval", "reset_check_interval", "eval_interval",
-                                           "dormant_interval", "checkpoint_interval", "num_threads"]),
+    ("an integer >= 1", lambda v: v >= 1, ["replay_ratio", "policy_update_interval",
+                                           "total_timesteps", "batch_size", "buffer_size",
+                                           "hidden_dim", "eval_episodes", "log_interval", "max_episode_steps"]),
+    ("an integer >= 0", lambda v: v >= 0, ["learning_starts", "eval_interval", "dormant_interval",
+                                           "checkpoint_interval", "num_threads", "reset_interval",
+                                           "reset_check_interval"]),
     ("> 0", lambda v: v > 0, ["q_lr", "policy_lr", "alpha_lr", "init_temperature"]),
     ("in [0, 1]", lambda v: 0 <= v <= 1, ["gamma", "rho"]),
     ("in [0, 1)", lambda v: 0 <= v < 1, ["dormant_tau"]),
@@ -769,8 +773,8 @@ def require(ok: bool, flag: str, allowed: str, value) -> None:
         raise FlagError(f"{flag} must be {allowed} (got {value!r})")
 
 
-def validate_args(args: Args) -> dict:
-    """A FlagError naming the flag for any bad input; returns the suite defaults it resolved."""
+def validate_args(args: Args) -> Args:
+    """A FlagError naming the flag for any bad input; returns the Args with the suite defaults resolved."""
     check_flag_rules(args, FLAG_RULES)
     name = args.run_name
     require(name is None or (name not in ("", ".", "..") and "/" not in name and os.sep not in name), "--run-name",
@@ -781,49 +785,236 @@ def validate_args(args: Args) -> dict:
             "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
     check_env_id(args.env_id)
     resolved = suite_defaults(args)  # what the flags mean together, with the suite defaults resolved
-    require(resolved["learning_starts"] < args.total_timesteps, "--learning-starts",
+    require(resolved.learning_starts < args.total_timesteps, "--learning-starts",
             f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made",
-            resolved["learning_starts"])
+            resolved.learning_starts)
     capacity = min(args.buffer_size, args.total_timesteps)
     require(args.batch_size <= capacity, "--batch-size",
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", args.batch_size)
     return resolved
 
 
-# -- Starting a run: checks, resume, run directory, seeds --------------------------------------
-def start_run(args: Args, run_dir: Optional[str]):
-    """(args, run_dir, checkpoint or None, device, resolved defaults), with the flags checked (on
-    --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
-    checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
-    if checkpoint:
-        check_resume_flags(args, checkpoint)
-        run_dir = os.path.dirname(checkpoint["path"])
-    configure_rendering(args.capture_video)  # before the checks import dm_control
-    resolved = validate_args(args)
-    if not run_dir:  # --run-name, or CleanRL's name (a second run started in the same second gets a suffix)
-        name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = base = os.path.join("runs", name)
-        suffix = 1
-        while not args.run_name and os.path.exists(run_dir):
-            suffix += 1
-            run_dir = f"{base}_{suffix}"
-    if not checkpoint and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+# -- The run: all that train() uses of the harness ---------------------------------------------
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, Ctrl-C, Slurm's time-limit warning
+PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
+VIDEO_FPS = 30  # playback rate of the evaluation videos
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_FORMAT = 2  # 2: the state_dict() layout of issue 37; the checkpoints before it have no number
+
+
+class Run:
+    """One training run's harness, and all of it that train() uses: `args` (the flags with the suite
+    defaults resolved), `envs` (training and evaluation), `restore` (what a checkpoint holds), `log`,
+    `after_updates` and `end_step`. It is made before the agent: the flags are checked (on --resume
+    against the checkpoint's), the run directory chosen, seeds set, the environments made and the logs
+    opened. Inside its `with` block SIGTERM, SIGINT and SIGUSR2 ask the loop to stop (end_step then
+    checkpoints); leaving the block at the run's end writes the final checkpoint."""
+
+    def __init__(self, args: Args, run_dir: Optional[str] = None):
+        self.checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
+        if self.checkpoint:
+            check_resume_flags(args, self.checkpoint)
+            run_dir = os.path.dirname(self.checkpoint["path"])
+        configure_rendering(args.capture_video)  # before the checks import dm_control
+        resolved = validate_args(args)
+        self.dir = run_dir or new_run_dir(args)
+        self.path = os.path.join(self.dir, CHECKPOINT_NAME)
+        check_run_dir(self.dir, self.path, resuming=self.checkpoint is not None)
+        if args.num_threads:
+            torch.set_num_threads(args.num_threads)
+        seed_everything(args.seed, args.torch_deterministic)
+        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
+        if self.device.type == "cpu":
+            keep_freed_cpu_memory()
+        self.envs = (make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps),
+                     make_env(args.env_id, args.seed + EVAL_SEED_OFFSET, args.capture_video, args.max_episode_steps))
+        act_dim = self.envs[0].action_space.shape[0]
+        self.flags, self.args = args, replace(resolved, target_entropy=resolve_target_entropy(resolved, act_dim))
+        self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
+        self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
+        # the logs: TensorBoard (W&B with --track) and config.json; on a terminal a progress bar, else
+        # (Slurm, nohup, --no-progress-bar) CleanRL-style console lines
+        from torch.utils.tensorboard import SummaryWriter
+        resumed_at = self.last_save
+        resolved = {"suite": "dmc" if is_dmc(self.args.env_id) else "mujoco",
+                    **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
+        if self.args.track:
+            import wandb
+            name = os.path.basename(self.dir)
+            wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
+                       config={**vars(self.flags), **resolved}, name=name, id=name, resume="allow", save_code=True)
+        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(self.dir, purge_step=None if resumed_at is None else resumed_at + 1)
+        write_config(self.dir, self.flags, resolved, resumed_at)
+        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
+            table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in resolved.items()}}
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
+        self.bar = tqdm(initial=resumed_at or 0, total=self.args.total_timesteps, unit="step", dynamic_ncols=True,
+                        file=sys.stdout, disable=None if self.args.progress_bar else True)  # None: on a terminal only
+        self.lines, self.started = bool(self.bar.disable), time.time()
+        self.say(f"run directory: {self.dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
+
+    def __enter__(self) -> "Run":
+        self.previous_handlers = {sig: signal.signal(sig, self.note_stop) for sig in STOP_SIGNALS}
+        return self
+
+    def note_stop(self, signum: int, frame) -> None:  # the loop finishes its step, checkpoints and stops
+        self.stop = signum
+
+    def __exit__(self, error_type, error, traceback) -> None:
+        try:
+            if error_type is None and not self.stop:  # the end of a run is always kept
+                self.save()
+                if self.args.save_model:
+                    model_path = os.path.join(self.dir, f"{self.args.exp_name}.model")
+                    write_model_file(self.state["agent"], self.args, model_path)
+                minutes, seconds = divmod(int(time.time() - self.started), 60)
+                self.say(f"done: global_step={self.progress.global_step}, last eval/episodic_return="
+                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}",
+                         with_bar=True)
+            elif self.stop:
+                print(f"stopped by signal {self.stop}; resume with --resume {self.dir}", file=sys.stderr)
+        finally:
+            for sig, handler in self.previous_handlers.items():
+                signal.signal(sig, handler)
+            self.bar.close()
+            self.writer.close()
+            for env in self.envs:
+                env.close()
+
+    def restore(self, progress, **state):
+        """Registers the loop's counters and what else a checkpoint holds (objects with state_dict(), torch
+        generators; `agent` is what the non-finite guard checks). On --resume it loads them, the global
+        generators and the training env's as the checkpoint left them. Returns the counters."""
+        self.progress, self.state = progress, state
+        if not self.checkpoint:
+            return progress
+        checkpoint, rng, env = self.checkpoint, self.checkpoint["rng"], self.envs[0]
+        for name, value in state.items():
+            if isinstance(value, torch.Generator):
+                value.set_state(rng[name])
+            else:
+                value.load_state_dict(with_run_optimizer_flags(checkpoint[name], value.state_dict()))
+        torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and self.device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded generator
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
+        env.unwrapped.np_random.bit_generator.state = rng["env"]
+        env.action_space.np_random.bit_generator.state = rng["action_space"]
+        if "dmc_task" in rng:
+            env.unwrapped._env.task.random.set_state(tuple(rng["dmc_task"]))
+        self.progress = type(progress)(**checkpoint["run"])
+        return self.progress
+
+    def log(self, values: dict, step: int, video: Optional[list] = None) -> None:
+        """Scalars under their tags at env step `step`; console lines for episodes (one per PRINT_INTERVAL_S)
+        and evaluations; --capture-video's frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
+        for tag, value in values.items():
+            self.writer.add_scalar(tag, float(value), step)
+        episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
+        if "charts/episodic_return" in values and episode_line_due:
+            self.last_episode_line = time.time()
+            self.say(f"global_step={step}, episodic_return={values['charts/episodic_return']:.1f}")
+        if "eval/episodic_return" in values:
+            self.say(f"global_step={step}, eval/episodic_return={values['eval/episodic_return']:.1f}, "
+                     f"eval_episodes={self.args.eval_episodes}, SPS={self.sps(step):g}", with_bar=True)
+        if video:
+            from moviepy import ImageSequenceClip
+            path = os.path.join("videos", os.path.basename(self.dir), f"eval_{step}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            ImageSequenceClip(video, fps=VIDEO_FPS).write_videofile(path, logger=None)
+            if self.args.track:
+                import wandb
+                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
+
+    def after_updates(self, stats: dict) -> None:
+        """After an env step's updates. A non-finite loss stops the run (one host sync per env step; a
+        non-finite parameter makes every later loss so). The first learning step in this process starts
+        the SPS clock, since the warm-up's random steps are a thousand times faster. Every --log-interval
+        env steps the losses are logged with SPS and the update counts."""
+        progress, step = self.progress, self.progress.global_step
+        self.sps_origin = self.sps_origin or (time.time(), step - 1)
+        if not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
+            bad = [tag for tag, value in stats.items() if not torch.isfinite(value).all()]
+            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else \
+                "no checkpoint was written"
+            raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {step} (after {progress.critic_updates} "
+                                 f"gradient updates); non-finite values in: "
+                                 f"{', '.join(non_finite(self.state['agent'].state_dict())) or 'none'}; {kept}")
+        if step % self.args.log_interval == 0:
+            self.log({**stats, "charts/SPS": self.sps(step), "charts/gradient_updates": progress.critic_updates,
+                      "charts/actor_updates": progress.actor_updates}, step)
+
+    def end_step(self, episode_done: bool) -> int:
+        """The end of an env step. The bar moves on, and a checkpoint is written when a stop signal came or
+        one is due: every --checkpoint-interval env steps, at the first episode end past each multiple, so
+        that no env state is pending. Returns the stop signal, or 0 to go on."""
+        self.bar.update()
+        step, interval = self.progress.global_step, self.args.checkpoint_interval
+        due = bool(interval) and episode_done and step // interval > (self.last_save or 0) // interval
+        if self.stop or due:
+            self.save()
+        return self.stop
+
+    def save(self) -> None:
+        """The checkpoint: all a resume needs to go on from this step. It is never written over the last
+        good one with a non-finite agent, and the logs up to this step reach the disk before it."""
+        step, env = self.progress.global_step, self.envs[0]
+        saved = {name: value.state_dict() for name, value in self.state.items() if hasattr(value, "state_dict")}
+        if bad := non_finite(saved["agent"]):
+            raise NonFiniteError(f"non-finite values in: {', '.join(bad)} at env step {step}; "
+                                 f"the last good checkpoint {self.path} is kept")
+        # torch's generators (CUDA's of the training device only), the training env's and its action space's;
+        # the eval env is reseeded at each evaluation, and Python's and NumPy's global generators are never drawn
+        rng = {"torch": torch.get_rng_state(), "env": env.unwrapped.np_random.bit_generator.state,
+               "action_space": env.action_space.np_random.bit_generator.state,
+               **{name: value.get_state() for name, value in self.state.items() if isinstance(value, torch.Generator)}}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        if hasattr(env.unwrapped, "_env"):  # a DMC task has its own RandomState, kept as plain data (weights_only)
+            rng["dmc_task"] = [v.tolist() if isinstance(v, np.ndarray) else v
+                               for v in env.unwrapped._env.task.random.get_state()]
+        self.writer.flush()
+        save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(self.flags), **saved,
+                         "rng": rng, "run": asdict(self.progress)}, self.path)
+        self.last_save = step
+        self.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
+
+    def sps(self, step: int) -> float:
+        since_time, since_step = self.sps_origin or (self.started, 0)
+        return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
+
+    def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
+        if self.lines:
+            print(line, flush=True)
+        elif with_bar:
+            self.bar.write(line, file=sys.stdout)
+
+
+def new_run_dir(args: Args) -> str:
+    """runs/{--run-name}, or CleanRL's runs/{env_id}__{exp_name}__{seed}__{unix time}. A second run started
+    in the same second gets a suffix, so that two runs never share a directory."""
+    base = os.path.join("runs", args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    run_dir, suffix = base, 1
+    while not args.run_name and os.path.exists(run_dir):
+        suffix += 1
+        run_dir = f"{base}_{suffix}"
+    return run_dir
+
+
+def check_run_dir(run_dir: str, path: str, resuming: bool) -> None:
+    """A run's checkpoint is never overwritten, and an unwritable directory fails now, not at the first checkpoint."""
+    if not resuming and os.path.exists(path):
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    existing = os.path.abspath(run_dir)  # an unwritable directory fails now, not at the first checkpoint
+    existing = os.path.abspath(run_dir)
     while not os.path.exists(existing):
         existing = os.path.dirname(existing)
     if not (os.path.isdir(existing) and os.access(existing, os.W_OK)):
         raise CheckpointError(f"run directory {run_dir!r} is not writable ({existing} is not a writable directory)")
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
-    if device.type == "cpu":
-        keep_freed_cpu_memory()
-    return args, run_dir, checkpoint, device, resolved
 
 
 def seed_everything(seed: int, torch_deterministic: bool) -> None:
@@ -836,25 +1027,6 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
     # else deterministic mode fills every new tensor, torch.empty too (replay storage, graph outputs)
     torch.utils.deterministic.fill_uninitialized_memory = False
-
-
-@contextmanager
-def stop_signals():
-    """While the block runs, SIGTERM / SIGINT (pre-emption, Ctrl-C) are noted in the list it gets,
-    so the loop can finish its step, checkpoint and stop."""
-    received = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
-                for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield received
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-# -- Logging: TensorBoard (W&B with --track), the progress bar or console lines, SPS -----------
-PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
-VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
@@ -885,90 +1057,7 @@ def git_commit() -> Optional[str]:
     return commit.stdout.strip() + ("+uncommitted" if dirty.stdout.strip() else "")
 
 
-class RunLog:
-    """TensorBoard scalars (and W&B with --track); on a terminal a progress bar, else (Slurm, nohup,
-    --no-progress-bar) CleanRL-style lines: episodes (one per PRINT_INTERVAL_S), evaluations, checkpoints."""
-
-    def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
-        from torch.utils.tensorboard import SummaryWriter
-        self.run_name, self.track = os.path.basename(run_dir), args.track
-        if args.track:
-            import wandb
-            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
-                       save_code=True)
-        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
-        self.writer = SummaryWriter(run_dir, purge_step=None if resumed_at is None else resumed_at + 1)
-        write_config(run_dir, args, resolved, resumed_at)
-        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
-            table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
-        self.progress = tqdm(initial=resumed_at or 0, total=args.total_timesteps, unit="step", dynamic_ncols=True,
-                             file=sys.stdout, disable=None if args.progress_bar else True)  # None: on a terminal only
-        self.lines, self.sps_origin = bool(self.progress.disable), None
-        self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
-
-    def close(self) -> None:
-        self.progress.close()
-        self.writer.close()
-
-    def say(self, line: str, with_bar: bool = False) -> None:
-        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
-        if self.lines:
-            print(line, flush=True)
-        elif with_bar:
-            self.progress.write(line, file=sys.stdout)
-
-    def scalars(self, values: dict, step: int, suffix: str = "") -> None:
-        for key, value in values.items():
-            self.writer.add_scalar(key + suffix, float(value), step)
-
-    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
-        self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
-        if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
-            self.last_episode_line = time.time()
-            self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
-
-    def start_clock(self, step: int) -> None:
-        """The first learning step in this process starts the SPS clock: the warm-up's random steps are
-        a thousand times faster (the bar's rate is tqdm's moving average, which follows the change)."""
-        if self.sps_origin is None:
-            self.sps_origin = (time.time(), step - 1)
-
-    def sps(self, step: int) -> float:
-        since_time, since_step = self.sps_origin or (self.started, 0)
-        return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
-
-    def losses(self, stats: dict, step: int, **counts) -> None:
-        """The last update's losses as losses/*; SPS and the given counts as charts/*."""
-        self.scalars({**{f"losses/{k}": v for k, v in stats.items()}, "charts/SPS": self.sps(step),
-                      **{f"charts/{k}": v for k, v in counts.items()}}, step)
-
-    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
-        mean = float(np.mean(returns))
-        self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
-        self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                 f"SPS={self.sps(step):g}", with_bar=True)
-        if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
-            from moviepy import ImageSequenceClip
-            path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
-            if self.track:
-                import wandb
-                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
-        return mean
-
-    def finish(self, step: int, last_eval: float) -> None:
-        minutes, seconds = divmod(int(time.time() - self.started), 60)
-        self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
-                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
-
-
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
-CHECKPOINT_NAME = "checkpoint.pt"
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
                    "run_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
@@ -983,103 +1072,27 @@ class NonFiniteError(RuntimeError):
     """A non-finite loss or parameter: the run stops, the last good checkpoint stays."""
 
 
-def agent_state(agent: SAC) -> dict:
-    names = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer", "alpha_optimizer")
-    return {**{name: getattr(agent, name).state_dict() for name in names},
-            "log_alpha": agent.log_alpha.detach().clone(), "initial_params": agent.initial_params}
+def with_run_optimizer_flags(stored: dict, current: dict) -> dict:
+    """A stored state_dict whose optimizers take this run's implementation flags (`current`'s). Moments
+    and step counts stay the checkpoint's, but --cudagraphs needs capturable Adam whatever it was before."""
+    out = dict(stored)
+    for name, value in current.items():
+        if isinstance(value, dict) and "param_groups" in value:
+            groups = [{**old, **{k: own[k] for k in RUN_OPTIMIZER_FLAGS if k in own}}
+                      for old, own in zip(stored[name]["param_groups"], value["param_groups"])]
+            out[name] = {**stored[name], "param_groups": groups}
+    return out
 
 
-def load_agent_state(agent: SAC, state: dict) -> None:
-    for name in ("actor", "qf", "qf_target"):
-        getattr(agent, name).load_state_dict(state[name])
-    for name in ("q_optimizer", "actor_optimizer", "alpha_optimizer"):
-        load_optimizer_state(getattr(agent, name), state[name])
-    with torch.no_grad():
-        agent.log_alpha.copy_(state["log_alpha"])
-        for name, tensors in state["initial_params"].items():
-            for mine, stored in zip(agent.initial_params[name], tensors):
-                mine.copy_(stored)
-
-
-def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from the checkpoint (torch puts a fused Adam's step counts on its
-    parameters' device), implementation flags from this run: --cudagraphs needs capturable Adam."""
-    flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
-    optimizer.load_state_dict(state)
-    for group, own in zip(optimizer.param_groups, flags):
-        group.update(own)
-
-
-BUFFER_FIELDS = ("obs", "next_obs", "actions", "rewards", "terminations")
-
-
-def buffer_state(rb: ReplayBuffer) -> dict:
-    """The filled part only, copied straight to the host."""
-    return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
-
-
-def load_buffer_state(rb: ReplayBuffer, state: dict) -> None:
-    """The checkpoint's rows, where they were. A longer run has a larger capacity (never a smaller
-    one than the rows: check_resume_flags); a ring wraps only at --buffer-size, which a resume keeps."""
-    for k in BUFFER_FIELDS:
-        getattr(rb, k)[: state["size"]] = state[k]
-    rb.size = state["size"]
-    rb.ptr = state["ptr"] if state["capacity"] == rb.capacity else rb.size % rb.capacity
-    rb.size_tensor.fill_(rb.size)
-
-
-def rng_states(env, measure_rng: torch.Generator, device) -> dict:
-    """torch's generators (CUDA's of the training device only), the measurements' own, the training
-    env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
-    and NumPy's global generator are never drawn in a run (tested)."""
-    states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
-              "env": env.unwrapped.np_random.bit_generator.state,
-              "action_space": env.action_space.np_random.bit_generator.state}
-    if device.type == "cuda":
-        states["cuda"] = torch.cuda.get_rng_state(device)
-    if hasattr(env.unwrapped, "_env"):  # a DMC task: its own RandomState
-        states["dmc_task"] = [v.tolist() if isinstance(v, np.ndarray) else v
-                              for v in env.unwrapped._env.task.random.get_state()]  # plain data: weights_only
-    return states
-
-
-def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
-    """Agent, buffer and generators (those of rng_states) as the checkpoint left them; returns its counters."""
-    load_agent_state(agent, checkpoint["agent"])
-    load_buffer_state(rb, checkpoint["buffer"])
-    states = checkpoint["rng"]
-    torch.set_rng_state(states["torch"])
-    measure_rng.set_state(states["measure"])
-    if "cuda" in states and rb.device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded generator
-        torch.cuda.set_rng_state(states["cuda"], rb.device)
-    env.unwrapped.np_random.bit_generator.state = states["env"]
-    env.action_space.np_random.bit_generator.state = states["action_space"]
-    if "dmc_task" in states:
-        env.unwrapped._env.task.random.set_state(tuple(states["dmc_task"]))
-    return checkpoint["run"]
-
-
-class Checkpoints:
-    """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
-    state pending), and at a stop or the end; never written with a non-finite agent."""
-
-    def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.path, self.interval = os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
-        self.last = global_step  # the step of the last save (a resume: the checkpoint's)
-
-    def due(self, global_step: int, episode_done: bool) -> bool:  # past a multiple the last save was not past
-        return bool(self.interval) and episode_done and global_step // self.interval > self.last // self.interval
-
-    def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
-        step = checkpoint["run"]["global_step"]
-        if bad := non_finite_parameters(agent.param_groups()):  # never written over the last good checkpoint
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
-                                 f"the last good checkpoint {self.path} is kept")
-        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
-        save_checkpoint(checkpoint, self.path)
-        self.last = step
-        log.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
+def non_finite(state: dict) -> list:
+    """The entries of a state_dict that hold a non-finite float."""
+    def finite(value) -> bool:
+        if torch.is_tensor(value):
+            return not value.is_floating_point() or bool(torch.isfinite(value).all())
+        if isinstance(value, dict):
+            return all(finite(v) for v in value.values())
+        return all(finite(v) for v in value) if isinstance(value, (list, tuple)) else True
+    return [name for name, value in state.items() if not finite(value)]
 
 
 def save_checkpoint(state: dict, path: str) -> None:
@@ -1114,6 +1127,10 @@ def load_checkpoint(path: str, script: str, device) -> dict:
     found = state.get("script") if isinstance(state, dict) else type(state).__name__
     if found != script:
         raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"--resume {path!r}: checkpoint format {state.get('format', 1)}, written by {script}.py "
+                              f"before 2026-12-24 (docs/changelog.md); this version reads format {CHECKPOINT_FORMAT}: "
+                              "finish that run with the version that wrote it")
     return {**state, "path": path}
 
 
@@ -1131,32 +1148,18 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
                               f"{'; '.join(differ)}")
 
 
-def non_finite_parameters(modules: dict) -> list:
-    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
-
-
-def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step whose last update's outputs are not finite (a non-finite
-    parameter makes every later loss so; a checkpoint checks the parameters themselves)."""
-    if stats and not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
-        bad = [f"losses/{key}" for key, value in agent.logged(stats).items() if not torch.isfinite(value).all()]
-        kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
-            "no checkpoint was written"
-        raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
-                             f"{num_updates} gradient updates); non-finite parameters in: "
-                             f"{', '.join(non_finite_parameters(agent.param_groups())) or 'none'}; {kept}")
-
-
 # -- Speed: one update as one function (--compile, --cudagraphs); the CPU allocator ------------
-def make_update_step(agent: SAC, rb: ReplayBuffer, args: Args, with_actor: bool = True):
-    """One gradient update (sample, critics, targets, and with `with_actor` actor and temperature)
-    as one function of no arguments, so that it can be compiled or captured as a CUDA graph whole."""
+def make_update_step(agent, rb: ReplayBuffer, args: Args):
+    """`update(with_actor)`: agent.update (Lines 6-15) on `rb`, each of its two forms one function of no
+    arguments, so that it can be compiled or captured as a CUDA graph whole; plain without the flags."""
+    steps = {}
+    for with_actor in (False, True):
+        def update_step(with_actor=with_actor) -> dict:
+            return agent.update(rb, with_actor)
 
-    def update_step() -> dict:
-        return agent.update(rb, with_actor)
-
-    update_step = torch.compile(update_step) if args.compile else update_step
-    return CudaGraphed(update_step) if args.cudagraphs else update_step
+        update_step = torch.compile(update_step) if args.compile else update_step
+        steps[with_actor] = CudaGraphed(update_step) if args.cudagraphs else update_step
+    return lambda with_actor: steps[with_actor]()
 
 
 class CudaGraphed:
@@ -1197,20 +1200,17 @@ def keep_freed_cpu_memory() -> None:
 
 
 # -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
-def save_model(agent, path: str, obs_dim: int, act_dim: int) -> None:
+def write_model_file(agent, args: Args, path: str) -> None:
     """The final actor and critics alone (no buffer, no optimizer): small, for evaluation or video."""
-    save_checkpoint({"script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim,
-                     "hidden_dim": agent.args.hidden_dim, "num_critics": NUM_CRITICS, "env_id": agent.args.env_id,
-                     "network_style": agent.actor.style,
+    obs_dim, act_dim = agent.actor.fc1.in_features, agent.actor.fc_mean.out_features
+    save_checkpoint({"script": SCRIPT, "obs_dim": obs_dim, "act_dim": act_dim, "hidden_dim": args.hidden_dim,
+                     "num_critics": agent.qf.num_critics, "env_id": args.env_id, "network_style": agent.actor.style,
                      "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)
 
 
 if __name__ == "__main__":
     try:
-        train(parse_args(sys.argv[1:]))
+        stopped_by = train(parse_args(sys.argv[1:]))
     except (FlagError, CheckpointError, NonFiniteError) as error:  # ours: one line (others: a traceback)
         sys.exit(f"error: {error}")
-    except KeyboardInterrupt as interrupt:  # SIGTERM / SIGINT: the checkpoint is written
-        signum = interrupt.args[0] if interrupt.args and isinstance(interrupt.args[0], int) else signal.SIGINT
-        print(f"stopped by signal {signum}; resume with --resume", file=sys.stderr)
-        sys.exit(128 + int(signum))
+    sys.exit(128 + stopped_by if stopped_by else 0)  # a stop signal: its checkpoint is written

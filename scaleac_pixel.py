@@ -20,8 +20,8 @@ import subprocess
 import sys
 import time
 from collections import deque
-from contextlib import closing, contextmanager
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field, replace
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 # headless rendering by default; must be set before MuJoCo or dm_control is imported
@@ -38,7 +38,8 @@ from tqdm import tqdm  # noqa: E402
 SCRIPT = "scaleac_pixel"  # checkpoints name the script that wrote them
 FRAME_SIZE = 84  # DrQ-v2 renders 84x84 RGB
 RENDER_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL, the default) or libosmesa6 with MUJOCO_GL=osmesa"
-MEASURE_SEED_OFFSET = 20_000  # seed of the measurements' own generator: seed + this (the eval env has seed + 10000)
+EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed: seed + this
+MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + this
 # DrQ-v2's difficulty classes (cfgs/task/{easy,medium,hard}.yaml): humanoid is hard, these are easy, the rest medium
 DRQV2_EASY_TASKS = {"cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup", "ball_in_cup-catch",
                     "finger-spin", "hopper-stand", "pendulum-swingup", "walker-stand", "walker-walk"}
@@ -177,26 +178,27 @@ class Args:
     tf32: bool = False
     """TF32 matmuls and convolutions on CUDA (faster on Ampere and later, 10-bit mantissas); off: full FP32"""
 
-    def __post_init__(self):
-        self.env_id = canonical_env_id(self.env_id)  # the Shimmy / CleanRL spelling of DMC tasks too (see below)
+    def __post_init__(self):  # Shimmy's and CleanRL's spelling of a DMC task: dm_control/hopper-hop-v0 is hopper-hop
+        if self.env_id.startswith("dm_control/") and self.env_id.endswith("-v0"):
+            self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
 
 
 # ---------------------------------------------------------------------------------------------
 # Task defaults: DrQ-v2's per-task configuration
 # ---------------------------------------------------------------------------------------------
-def task_defaults(args: Args) -> dict:
-    """DrQ-v2's per-task settings, resolved from the env id (explicit flags win)."""
-    domain = args.env_id.split("-", 1)[0]
-    difficulty = "hard" if domain == "humanoid" else ("easy" if args.env_id in DRQV2_EASY_TASKS else "medium")
+def difficulty(env_id: str) -> str:  # DrQ-v2's class of a task
+    domain = env_id.split("-", 1)[0]
+    return "hard" if domain == "humanoid" else ("easy" if env_id in DRQV2_EASY_TASKS else "medium")
+
+
+def task_defaults(args: Args) -> Args:
+    """The Args a run uses: where a flag is None, DrQ-v2's per-task setting."""
+    humanoid = args.env_id.split("-", 1)[0] == "humanoid"
     task = {"n_step": 3, "batch_size": 256, "buffer_size": 1_000_000, **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
-    return {"difficulty": difficulty,
-            "std_schedule_steps": args.std_schedule_steps or STD_SCHEDULE_STEPS[difficulty],
-            "lr": args.lr or (8e-5 if domain == "humanoid" else 1e-4),
-            "feature_dim": args.feature_dim or (100 if domain == "humanoid" else 50),
-            "n_step": args.n_step or task["n_step"],
-            "batch_size": args.batch_size or task["batch_size"],
-            "buffer_size": args.buffer_size or task["buffer_size"],
-            "camera_id": 2 if domain == "quadruped" else 0}
+    return replace(args, std_schedule_steps=args.std_schedule_steps or STD_SCHEDULE_STEPS[difficulty(args.env_id)],
+                   lr=args.lr or (8e-5 if humanoid else 1e-4),
+                   feature_dim=args.feature_dim or (100 if humanoid else 50),
+                   **{name: getattr(args, name) or task[name] for name in task})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -346,6 +348,7 @@ def random_shift(images: torch.Tensor, pad: int = 4, shifts: Optional[torch.Tens
 # ---------------------------------------------------------------------------------------------
 RANDOM_BITS = 62  # uniform_indices: 62 random bits reduced modulo the size
 CPU_INITIAL_SLOTS = 16_384  # the frame buffer's first storage on CPU; it doubles as it fills
+BUFFER_FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions")
 
 
 def uniform_indices(batch_size: int, size: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
@@ -398,8 +401,7 @@ class FrameReplayBuffer:
         self.capacity = capacity
 
     def bytes_per_slot(self) -> int:
-        return sum(getattr(self, k)[0].numel() * getattr(self, k).element_size() for k in
-                   ["frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions"])
+        return sum(getattr(self, k)[0].numel() * getattr(self, k).element_size() for k in BUFFER_FIELDS)
 
     def _write_frame(self, frame, position: int) -> None:
         if self.ptr == self.capacity and self.capacity < self.max_capacity:
@@ -471,6 +473,27 @@ class FrameReplayBuffer:
         return {"obs": self.stack(slots), "actions": self.actions[slots], "rewards": ret, "discounts": discount,
                 "next_obs": self.stack(next_slots)}
 
+    def state_dict(self) -> dict:
+        """The filled part only, copied straight to the host (a checkpoint)."""
+        return {"ptr": self.ptr, "size": self.size, "capacity": self.capacity,
+                **{k: getattr(self, k)[: self.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
+
+    def load_state_dict(self, state: dict) -> None:
+        size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in BUFFER_FIELDS}
+        wrapped = size == state["capacity"] and ptr % state["capacity"] != 0
+        if wrapped and state["capacity"] != self.max_capacity:  # may grow now: lay the ring out oldest first
+            order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])[-self.max_capacity:]
+            data = {k: v[order] for k, v in data.items()}
+            size = ptr = len(order)
+        self.size = 0  # nothing to copy into new storage: the checkpoint's rows follow
+        capacity = max(min(size, self.max_capacity) if wrapped else state["capacity"], self.capacity)
+        if capacity != self.capacity:  # on CUDA the storage is whole from the start
+            self._allocate(capacity)
+        for k in BUFFER_FIELDS:
+            getattr(self, k)[:size] = data[k]
+        self.ptr, self.size = ptr, size
+        self.size_tensor.fill_(self.size)
+
 
 # ---------------------------------------------------------------------------------------------
 # Dormant neurons, Definition 1 / Eq. (5)
@@ -518,23 +541,32 @@ def shrink_perturb_(params: list, initial_params: list, alpha: float) -> None:
     torch._foreach_lerp_(params, initial_params, 1.0 - alpha)
 
 
+@torch.no_grad()
+def zero_optimizer_state_(optimizer: torch.optim.Optimizer) -> None:
+    """Adam's moments and step counts back to zero, the state of a fresh Adam."""
+    for state in optimizer.state.values():
+        for value in state.values():
+            if torch.is_tensor(value):
+                value.zero_()
+
+
 class VisualScaleAC:
     """DrQ-v2's encoder, actor, critic (N heads) and target critic, plus the stored initial
     parameters that Shrink & Perturb returns towards."""
 
-    def __init__(self, obs_shape, act_dim: int, args: Args, device, resolved: dict):
-        self.args, self.device, self.resolved = args, device, resolved
-        feature_dim, lr = resolved["feature_dim"], resolved["lr"]
+    def __init__(self, obs_shape, act_dim: int, args: Args, device):
+        self.args, self.device = args, device
         self.encoder = Encoder(obs_shape[0], obs_shape[1]).to(device)
-        self.actor = Actor(self.encoder.repr_dim, act_dim, feature_dim, args.hidden_dim).to(device)
+        self.actor = Actor(self.encoder.repr_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
         # Line 1: critics phi_i and targets phi_bar_i <- phi_i (no target encoder, as DrQ-v2)
-        self.critic = Critic(self.encoder.repr_dim, act_dim, feature_dim, args.hidden_dim, args.num_critics).to(device)
-        self.critic_target = Critic(self.encoder.repr_dim, act_dim, feature_dim, args.hidden_dim,
+        self.critic = Critic(self.encoder.repr_dim, act_dim, args.feature_dim, args.hidden_dim,
+                             args.num_critics).to(device)
+        self.critic_target = Critic(self.encoder.repr_dim, act_dim, args.feature_dim, args.hidden_dim,
                                     args.num_critics).to(device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        # speed: fused, one kernel per step; capturable for --cudagraphs (appendix); the same Adam either way
-        adam = dict(lr=lr, fused=True, capturable=args.cudagraphs)
+        # fused runs one kernel per step and --cudagraphs needs capturable; the same Adam either way
+        adam = dict(lr=args.lr, fused=True, capturable=args.cudagraphs)
         self.encoder_optimizer = torch.optim.Adam(self.encoder.parameters(), **adam)
         self.critic_optimizer = torch.optim.Adam(self.critic.parameters(), **adam)
         self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), **adam)
@@ -545,15 +577,11 @@ class VisualScaleAC:
         self.fau_sum = torch.zeros((), device=device)  # Adaptive RR: critic FAU summed over updates
         self.fau_count = 0
 
-    def optimizers(self) -> dict:
-        return {"encoder": self.encoder_optimizer, "critic": self.critic_optimizer, "actor": self.actor_optimizer}
-
-    def param_groups(self) -> dict:  # for the appendix's non-finite guard: every parameter, by network
-        return {**{name: list(m.parameters()) for name, m in self.networks().items()},
-                "critic_target": list(self.critic_target.parameters())}
-
     def networks(self) -> dict:
         return {"encoder": self.encoder, "critic": self.critic, "actor": self.actor}
+
+    def optimizers(self) -> dict:  # by the network each one trains
+        return {"encoder": self.encoder_optimizer, "critic": self.critic_optimizer, "actor": self.actor_optimizer}
 
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
@@ -573,21 +601,23 @@ class VisualScaleAC:
     def update_critic(self, h, next_h, data, members=None, noise=None) -> dict:
         """Lines 8-11: every head regresses onto the same y (Eq. (14)); encoder trained by this loss."""
         if members is None:
-            members = sample_target_indices(self.args.num_critics, self.args.num_min_critics, self.device)
-        target = self.critic_target_value(next_h, data, members, noise)
+            members = sample_target_indices(self.args.num_critics, self.args.num_min_critics, self.device)  # Line 8
+        target = self.critic_target_value(next_h, data, members, noise)  # Line 9
         activations = self.critic.hidden_activations(h, data["actions"])
         q_values = self.critic.fc3(activations[-1]).squeeze(-1)  # [N, B]
         qf_loss = (q_values - target).pow(2).mean(dim=1).sum()
         self.encoder_optimizer.zero_grad(set_to_none=True)
         self.critic_optimizer.zero_grad(set_to_none=True)
         qf_loss.backward()
-        self.critic_optimizer.step()
+        self.critic_optimizer.step()  # Lines 10-11
         self.encoder_optimizer.step()
-        stats = {"qf_loss_sum": qf_loss.detach(), "q_values": q_values.detach()}  # summarised by `logged`
         if self.args.adaptive_rr:  # Adaptive RR's FAU: share of positive units in the Q heads' hidden layers
             active = sum((a.detach() > 0).sum() for a in activations[1:])
             self.fau_sum += active / sum(a.numel() for a in activations[1:])
-        return stats
+        q_values = q_values.detach()
+        spread = q_values.std(dim=0).mean() if self.args.num_critics > 1 else torch.zeros((), device=self.device)
+        return {"losses/qf_loss": qf_loss.detach() / self.args.num_critics,  # the heads' mean MSE
+                "losses/q_values": q_values.mean(), "losses/q_ensemble_std": spread}
 
     @torch.no_grad()
     def update_target(self) -> None:
@@ -605,22 +635,12 @@ class VisualScaleAC:
         actor_loss.backward()
         self.actor_optimizer.step()
         self.critic.requires_grad_(True)
-        return {"actor_loss": actor_loss.detach()}
-
-    def logged(self, stats: dict) -> dict:
-        """Logging only: the losses/* of an update's outputs, computed at log steps (no other update pays
-        for them): qf_loss is the heads' mean MSE, q_ensemble_std their spread."""
-        q_values = stats["q_values"]
-        spread = q_values.std(dim=0).mean() if self.args.num_critics > 1 else torch.zeros((), device=self.device)
-        out = {"qf_loss": stats["qf_loss_sum"] / self.args.num_critics, "q_values": q_values.mean(),
-               "q_ensemble_std": spread}
-        if "actor_loss" in stats:
-            out["actor_loss"] = stats["actor_loss"]
-        return out
+        return {"losses/actor_loss": actor_loss.detach()}
 
     def update(self, rb: "FrameReplayBuffer", with_actor: bool) -> dict:
-        """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides)."""
-        data = rb.sample(self.resolved["batch_size"])  # Line 6: stacks and n-step returns rebuilt here
+        """One gradient update: Lines 6-12, and Line 15 when `with_actor` (Line 14 decides).
+        Returns its losses under their TensorBoard tags."""
+        data = rb.sample(self.args.batch_size)  # Line 6: stacks and n-step returns rebuilt here
         obs, next_obs = data["obs"].float(), data["next_obs"].float()
         if self.args.augmentation:  # Line 7: independent random shifts of obs and next obs
             obs, next_obs = random_shift(obs), random_shift(next_obs)
@@ -633,19 +653,15 @@ class VisualScaleAC:
             stats.update(self.update_actor(h))  # Line 15, Eq. (15)
         return stats
 
-    def shrink_perturb(self, networks: str) -> None:
+    def shrink_perturb(self) -> None:
         """Line 19: Eq. (6)-(7) on the chosen networks (Appendix A: the encoder as the critic)."""
-        alpha = self.args.shrink_perturb_alpha
-        optimizers = self.optimizers()
-        for name in networks.split("+"):
-            shrink_perturb_(list(self.networks()[name].parameters()), self.initial_params[name], alpha)
+        keep = self.args.shrink_perturb_alpha  # the paper's alpha
+        for name in self.args.shrink_perturb_networks.split("+"):
+            shrink_perturb_(list(self.networks()[name].parameters()), self.initial_params[name], keep)
             if name == "critic" and self.args.shrink_perturb_targets == "shrink":
-                shrink_perturb_(list(self.critic_target.parameters()), self.initial_params["critic"], alpha)
+                shrink_perturb_(list(self.critic_target.parameters()), self.initial_params["critic"], keep)
             if self.args.shrink_perturb_optimizer == "reset":
-                for state in optimizers[name].state.values():
-                    for value in state.values():
-                        if torch.is_tensor(value):
-                            value.zero_()
+                zero_optimizer_state_(self.optimizers()[name])
 
     @torch.no_grad()
     def dormant(self, data: dict, tau: float) -> dict:
@@ -662,6 +678,25 @@ class VisualScaleAC:
             out.update({f"dormant/{name}_layer{i + 1}": v for i, v in enumerate(per_layer)})
         return out
 
+    def state_dict(self) -> dict:
+        """All a resume needs of the agent: networks, optimizers, theta_0 and Adaptive RR's FAU sums."""
+        return {**{name: m.state_dict() for name, m in self.networks().items()},
+                "critic_target": self.critic_target.state_dict(),
+                **{f"{name}_optimizer": opt.state_dict() for name, opt in self.optimizers().items()},
+                "initial_params": self.initial_params, "fau_sum": self.fau_sum.clone(), "fau_count": self.fau_count}
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        for name, module in self.networks().items():
+            module.load_state_dict(state[name])
+        self.critic_target.load_state_dict(state["critic_target"])
+        for name, optimizer in self.optimizers().items():
+            optimizer.load_state_dict(state[f"{name}_optimizer"])
+        for name, tensors in self.initial_params.items():
+            torch._foreach_copy_(tensors, state["initial_params"][name])
+        self.fau_sum.copy_(state["fau_sum"])
+        self.fau_count = state["fau_count"]
+
 
 # ---------------------------------------------------------------------------------------------
 # The replay ratio of each step: fractional ratios and Adaptive RR
@@ -673,13 +708,12 @@ class UpdateSchedule:
     episode that ends at the check with the previous check's value (at the first check: the FAU
     of the first update) and switches when they differ by at most `fau_gap`."""
 
-    def __init__(self, args: Args, state: Optional[dict] = None):
+    def __init__(self, args: Args):
         self.args = args
         self.replay_ratio = args.adaptive_rr_low if args.adaptive_rr else args.replay_ratio
         self.credit = 0.0
         self.last_fau: Optional[float] = None
         self.switched_at: Optional[int] = None
-        vars(self).update(state or {})  # on resume: the checkpoint's (see state())
 
     def updates_this_step(self) -> int:
         self.credit += self.replay_ratio
@@ -710,49 +744,71 @@ class UpdateSchedule:
             agent.fau_count = 0
         return self.switched_at == global_step
 
-    def state(self) -> dict:  # what a checkpoint keeps (a resume sets these attributes back)
+    def state_dict(self) -> dict:
         return {k: v for k, v in vars(self).items() if k != "args"}
+
+    def load_state_dict(self, state: dict) -> None:
+        vars(self).update(state)
+
+
+# ---------------------------------------------------------------------------------------------
+# The observation: DrQ-v2's stack of the last k frames
+# ---------------------------------------------------------------------------------------------
+class FrameStack:
+    """The last `k` frames as one [3k, 84, 84] observation; at an episode's start the first frame
+    fills the stack (DrQ-v2's frame stacking)."""
+
+    def __init__(self, k: int):
+        self.frames = deque(maxlen=k)
+
+    def reset(self, frame: np.ndarray) -> np.ndarray:
+        self.frames.extend([frame] * (self.frames.maxlen - 1))
+        return self.step(frame)
+
+    def step(self, frame: np.ndarray) -> np.ndarray:
+        self.frames.append(frame)
+        return np.concatenate(list(self.frames), axis=0)
 
 
 # ---------------------------------------------------------------------------------------------
 # Training: Algorithm 2
 # ---------------------------------------------------------------------------------------------
-def train(args: Args, run_dir: Optional[str] = None) -> dict:
-    """Runs (or resumes) one run of Algorithm 2. Returns the agent, buffer and counters (for the tests)."""
-    args, run_dir, checkpoint, device, resolved = start_run(args, run_dir)  # appendix: checks, resume, seeds
-    env, eval_env = (make_env(args, seed, resolved["camera_id"]) for seed in (args.seed, args.seed + 10_000))
-    act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
-    agent = VisualScaleAC(obs_shape, act_dim, args, device, resolved)  # Line 1
-    rb = FrameReplayBuffer(min(resolved["buffer_size"], 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
-                           act_dim, args.frame_stack, resolved["n_step"], args.gamma, device)  # T steps: T + 1 frames
-    schedule = UpdateSchedule(args, checkpoint["schedule"] if checkpoint else None)
-    # measurements draw their replay samples from their own generator: measuring never changes the run
-    measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)  # on the CPU: resumable anywhere
-    counters = restore_run(checkpoint, agent, rb, env, measure_rng) if checkpoint else {}
-    global_step, episode = counters.get("global_step", 0), counters.get("episode", 0)
-    num_updates, actor_updates = counters.get("num_updates", 0), counters.get("actor_updates", 0)
-    shrink_perturb_steps, last_eval = counters.get("shrink_perturb_steps", []), counters.get("last_eval", float("nan"))
-    critic_step, critic_and_actor_step = (make_update_step(agent, rb, args, with_actor) for with_actor in (False, True))
-    log = FrameRunLog(args, run_dir, resolved, checkpoint)  # appendix: logging
-    checkpoints = Checkpoints(args, run_dir, global_step)  # appendix: when and where checkpoints go
+@dataclass
+class Progress:
+    """The loop's counters: what a checkpoint keeps beside the agent, the buffer, the schedule and the generators."""
+    global_step: int = 0
+    critic_updates: int = 0
+    actor_updates: int = 0
+    episode: int = 0
+    shrink_perturb_steps: list = field(default_factory=list)
+    last_eval: float = math.nan
 
-    def save() -> None:  # the whole checkpoint: all a resume needs to go on from this step
-        checkpoints.save({"script": SCRIPT, "args": vars(args), "agent": agent_state(agent), "buffer": buffer_state(rb),
-                          "rng": rng_states(env, measure_rng, device),
-                          "schedule": schedule.state(), "by_frame": log.by_frame_after(global_step),
-                          "run": dict(global_step=global_step, num_updates=num_updates, actor_updates=actor_updates,
-                                      episode=episode, shrink_perturb_steps=shrink_perturb_steps,
-                                      last_eval=last_eval)}, agent, log)
 
-    with closing(log), stop_signals() as stop:
+def train(args: Args, run_dir: Optional[str] = None) -> int:
+    """Runs (or resumes) one run of Algorithm 2. Returns 0 at its end, or the signal that stopped it
+    (SIGTERM, SIGINT, SIGUSR2) once this step's checkpoint is written."""
+    with Run(args, run_dir) as run:  # appendix: input checks, resume, run directory, seeds, environments, logs
+        args, (env, eval_env) = run.args, run.envs  # args: every task default resolved (task_defaults)
+        device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
+        agent = VisualScaleAC(obs_shape, act_dim, args, device)  # Line 1
+        rb = FrameReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
+                               act_dim, args.frame_stack, args.n_step, args.gamma, device)  # T steps: T + 1 frames
+        schedule = UpdateSchedule(args)
+        # the measurements draw their samples from their own generator, so measuring never changes the run
+        measure_rng = torch.Generator().manual_seed(args.seed + MEASURE_SEED_OFFSET)
+        progress = run.restore(Progress(), agent=agent, buffer=rb, schedule=schedule, measure_rng=measure_rng)
+        update = make_update_step(agent, rb, args)  # agent.update, compiled or graphed with --compile / --cudagraphs
+
         needs_reset, stack, stats = True, FrameStack(args.frame_stack), {}
-        for global_step in range(global_step + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
-            if needs_reset:  # reset at the start of a step, so a checkpoint never holds a half-done env
+        for global_step in range(progress.global_step + 1, args.total_timesteps + 1):  # Line 2: t (agent steps)
+            progress.global_step = global_step
+            if needs_reset:  # the env resets at the start of a step, so a checkpoint never holds a half-done one
                 frame, _ = env.reset(seed=args.seed if global_step == 1 else None)
                 obs = stack.reset(frame)
                 rb.add_first(frame)
                 episodic_return, episodic_length, needs_reset = 0.0, 0, False
-            agent.std.fill_(std_schedule(global_step, resolved["std_schedule_steps"]))
+            agent.std.fill_(std_schedule(global_step, args.std_schedule_steps))
             # Line 3: a_t = mu(s_t) + noise of the scheduled std (uniform random during the seed frames)
             action = env.action_space.sample() if global_step <= args.learning_starts else agent.act(obs)
             frame, reward, terminated, truncated, _ = env.step(action)
@@ -760,63 +816,49 @@ def train(args: Args, run_dir: Optional[str] = None) -> dict:
             rb.add(action, reward, terminated, truncated, frame)  # Line 4: the new frame, stored once
             obs, needs_reset = stack.step(frame), terminated or truncated
             if needs_reset:
-                episode += 1
-                log.episode(episodic_return, episodic_length, global_step)  # and by frame
-                if schedule.on_episode_end(episode, agent, global_step):  # Adaptive RR switched its ratio now
-                    log.scalars({"charts/adaptive_rr_switch_step": global_step,
-                                 "charts/adaptive_rr_switch_frame": global_step * args.action_repeat}, global_step)
+                progress.episode += 1
+                run.log({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length,
+                         "charts/episodic_return_by_frame": episodic_return}, global_step)
+                if schedule.on_episode_end(progress.episode, agent, global_step):  # Adaptive RR switched now
+                    run.log({"charts/adaptive_rr_switch_step": global_step,
+                             "charts/adaptive_rr_switch_frame": global_step * args.action_repeat}, global_step)
 
             if global_step > args.learning_starts:
-                log.start_clock(global_step)  # appendix: SPS from the first learning step
                 n_updates = schedule.updates_this_step()  # N_RR this step: a fraction accumulates over steps
-                with updates_on_the_heap(device):  # appendix: CPU allocator
-                    for n_rr in range(1, n_updates + 1):  # Line 5
-                        if n_rr % args.policy_update_interval == 0 or n_rr == n_updates:  # Line 14
-                            stats = critic_and_actor_step()  # Lines 6-12, then Line 15
-                            actor_updates += 1
-                        else:
-                            stats = critic_step()  # Lines 6-12
-                num_updates += n_updates
+                for n_rr in range(1, n_updates + 1):  # Line 5
+                    with_actor = n_rr % args.policy_update_interval == 0 or n_rr == n_updates  # Line 14
+                    stats = update(with_actor)  # Lines 6-12, and Line 15 with the actor
+                    progress.actor_updates += int(with_actor)
+                progress.critic_updates += n_updates
                 schedule.count_updates(agent, n_updates)
-                check_finite(stats, agent, global_step, num_updates, checkpoints.path)  # appendix
-                if global_step % args.log_interval == 0:
-                    log.losses(agent.logged(stats), global_step, gradient_updates=num_updates,
-                               actor_updates=actor_updates, replay_ratio=schedule.replay_ratio,
-                               exploration_std=agent.std)
+                run.after_updates(stats, {"charts/replay_ratio": schedule.replay_ratio,
+                                          "charts/exploration_std": agent.std})  # appendix: the non-finite guard, logs
 
-            # measurements see the agent as trained up to step t: before an S&P that falls on it
+            # the measurements see the agent as trained up to step t, before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0 and rb.has_samples():
-                data = rb.sample(args.dormant_batch_size, measure_rng)
-                log.scalars(agent.dormant(data, args.dormant_tau), global_step)
+                run.log(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
-                frames = [] if args.capture_video else None  # the first episode, for --capture-video
-                last_eval = log.evaluation(evaluate(agent, eval_env, args, args.seed + 10_000 + global_step, frames),
-                                           global_step, frames)  # and by frame
+                frames = [] if args.capture_video else None  # the first episode's, for --capture-video
+                returns = evaluate(agent, eval_env, args, args.seed + EVAL_SEED_OFFSET + global_step, frames)
+                progress.last_eval = float(np.mean(returns))
+                run.log({"eval/episodic_return": progress.last_eval, "eval/episodic_return_std": float(np.std(returns)),
+                         "eval/episodic_return_by_frame": progress.last_eval}, global_step, video=frames)
 
-            # Lines 18-19: Shrink & Perturb every T_R agent steps
-            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:
-                measurable = args.dormant_interval and rb.has_samples()
-                data = rb.sample(args.dormant_batch_size, measure_rng) if measurable else None
-                if data is not None:
-                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_before_shrink_perturb")
-                agent.shrink_perturb(args.shrink_perturb_networks)  # Line 19
-                if data is not None:  # the same samples: the drop S&P causes
-                    log.scalars(agent.dormant(data, args.dormant_tau), global_step, suffix="_after_shrink_perturb")
-                shrink_perturb_steps.append(global_step)
-                log.scalars({"charts/shrink_perturb_events": len(shrink_perturb_steps)}, global_step)
-            log.progress.update()  # appendix: the progress bar
+            if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:  # Line 18: t mod T_R = 0
+                # the dormant ratio just before and after, on the same samples: the drop S&P causes
+                data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval and rb.has_samples() \
+                    else None
+                before = agent.dormant(data, args.dormant_tau) if data else {}
+                agent.shrink_perturb()  # Line 19: Eq. (6)-(7)
+                after = agent.dormant(data, args.dormant_tau) if data else {}
+                progress.shrink_perturb_steps.append(global_step)
+                run.log({**{f"{k}_before_shrink_perturb": v for k, v in before.items()},
+                         **{f"{k}_after_shrink_perturb": v for k, v in after.items()},
+                         "charts/shrink_perturb_events": len(progress.shrink_perturb_steps)}, global_step)
 
-            if stop or checkpoints.due(global_step, episode_done=needs_reset):  # a signal, or an interval passed
-                save()
-            if stop:  # this step is done and kept: stop
-                raise KeyboardInterrupt(stop[0])
-        save()  # the end of a run is always kept
-        if args.save_model:
-            save_model(agent, os.path.join(run_dir, f"{args.exp_name}.model"), obs_shape, act_dim)
-        log.finish(global_step, last_eval)
-    return {"agent": agent, "buffer": rb, "num_updates": num_updates, "actor_updates": actor_updates,
-            "schedule": schedule, "adaptive_rr_switch": schedule.switched_at, "run_dir": run_dir, "resolved": resolved,
-            "shrink_perturb_steps": shrink_perturb_steps, "last_eval": last_eval, "checkpoint_path": checkpoints.path}
+            if stopped_by := run.end_step(episode_done=needs_reset):  # appendix: the bar; a checkpoint when due
+                return stopped_by  # a stop signal came: this step is done and kept
+    return 0  # leaving the `with` block wrote the final checkpoint (and --save-model's file)
 
 
 def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, frames: Optional[list] = None) -> list:
@@ -891,9 +933,10 @@ class PixelDMCEnv(gym.Env):
         return self._frame(), reward, terminated, truncated, {}
 
 
-def make_env(args: Args, seed: int, camera_id: int) -> PixelDMCEnv:
+def make_env(args: Args, seed: int) -> PixelDMCEnv:
     """The env, with one test render: no working OpenGL is one clear error, not MuJoCo's crash."""
     domain, task = dmc_task(args.env_id)
+    camera_id = 2 if domain == "quadruped" else 0  # DrQ-v2's camera: quadruped's is camera 2
     try:
         env = PixelDMCEnv(domain, task, seed, args.action_repeat, camera_id, args.max_episode_steps)
         env.reset(seed=seed)
@@ -908,34 +951,12 @@ def configure_rendering(capture_video: bool) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
 
-class FrameStack:
-    """The last `k` frames as one [3k, 84, 84] observation; at an episode's start the first frame
-    fills the stack (DrQ-v2's frame stacking)."""
-
-    def __init__(self, k: int):
-        self.frames = deque(maxlen=k)
-
-    def reset(self, frame: np.ndarray) -> np.ndarray:
-        self.frames.extend([frame] * (self.frames.maxlen - 1))
-        return self.step(frame)
-
-    def step(self, frame: np.ndarray) -> np.ndarray:
-        self.frames.append(frame)
-        return np.concatenate(list(self.frames), axis=0)
-
-
 # -- Input checks: one line naming the flag, before any rendering starts -----------------------
 class RenderingError(RuntimeError):
     def __init__(self, error: Exception):  # no working OpenGL: one line naming the backend and the packages
         first_line = (str(error).strip().splitlines() or [""])[0]
         super().__init__(f"headless rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')} "
                          f"({type(error).__name__}: {first_line}); install {RENDER_PACKAGES}")
-
-
-def canonical_env_id(env_id: str) -> str:
-    """Shimmy's and CleanRL's `dm_control/hopper-hop-v0` -> `hopper-hop`; every other id unchanged."""
-    alias = env_id.startswith("dm_control/") and env_id.endswith("-v0")
-    return env_id.removeprefix("dm_control/").removesuffix("-v0") if alias else env_id
 
 
 def dmc_task(env_id: str) -> Optional[tuple]:
@@ -995,8 +1016,8 @@ def require(ok: bool, flag: str, allowed: str, value) -> None:
         raise FlagError(f"{flag} must be {allowed} (got {value!r})")
 
 
-def validate_args(args: Args) -> dict:
-    """A FlagError naming the flag for any bad input; returns the task defaults it resolved."""
+def validate_args(args: Args) -> Args:
+    """A FlagError naming the flag for any bad input; returns the Args with the task defaults resolved."""
     check_flag_rules(args, FLAG_RULES)
     name = args.run_name
     require(name is None or (name not in ("", ".", "..") and "/" not in name and os.sep not in name), "--run-name",
@@ -1015,46 +1036,243 @@ def validate_args(args: Args) -> dict:
     resolved = task_defaults(args)  # what the flags mean together, with the task defaults resolved
     require(args.learning_starts < args.total_timesteps, "--learning-starts",
             f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", args.learning_starts)
-    capacity = min(resolved["buffer_size"], args.total_timesteps)
-    require(resolved["batch_size"] <= capacity, "--batch-size",
-            f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved["batch_size"])
+    capacity = min(resolved.buffer_size, args.total_timesteps)
+    require(resolved.batch_size <= capacity, "--batch-size",
+            f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved.batch_size)
     return resolved
 
 
-# -- Starting a run: checks, resume, run directory, seeds --------------------------------------
-def start_run(args: Args, run_dir: Optional[str]):
-    """(args, run_dir, checkpoint or None, device, resolved defaults), with the flags checked (on
-    --resume against the checkpoint's), the run directory writable (made by the logger) and seeds set."""
-    checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
-    if checkpoint:
-        check_resume_flags(args, checkpoint)
-        run_dir = os.path.dirname(checkpoint["path"])
-    configure_rendering(args.capture_video)  # before the checks import dm_control
-    resolved = validate_args(args)
-    if not run_dir:  # --run-name, or CleanRL's name (a second run started in the same second gets a suffix)
-        name = args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-        run_dir = base = os.path.join("runs", name)
-        suffix = 1
-        while not args.run_name and os.path.exists(run_dir):
-            suffix += 1
-            run_dir = f"{base}_{suffix}"
-    if not checkpoint and os.path.exists(os.path.join(run_dir, CHECKPOINT_NAME)):  # never overwrite a run's checkpoint
+# -- The run: all that train() uses of the harness ---------------------------------------------
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, Ctrl-C, Slurm's time-limit warning
+PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
+VIDEO_FPS = 30  # playback rate of the evaluation videos
+CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_FORMAT = 2  # 2: the state_dict() layout of issue 37; the checkpoints before it have no number
+
+
+class Run:
+    """One training run's harness, and all of it that train() uses: `args` (the flags with the suite
+    defaults resolved), `envs` (training and evaluation), `restore` (what a checkpoint holds), `log`,
+    `after_updates` and `end_step`. It is made before the agent: the flags are checked (on --resume
+    against the checkpoint's), the run directory chosen, seeds set, the environments made and the logs
+    opened. Inside its `with` block SIGTERM, SIGINT and SIGUSR2 ask the loop to stop (end_step then
+    checkpoints); leaving the block at the run's end writes the final checkpoint."""
+
+    def __init__(self, args: Args, run_dir: Optional[str] = None):
+        self.checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
+        if self.checkpoint:
+            check_resume_flags(args, self.checkpoint)
+            run_dir = os.path.dirname(self.checkpoint["path"])
+        configure_rendering(args.capture_video)  # before the checks import dm_control
+        resolved = validate_args(args)
+        self.dir = run_dir or new_run_dir(args)
+        self.path = os.path.join(self.dir, CHECKPOINT_NAME)
+        check_run_dir(self.dir, self.path, resuming=self.checkpoint is not None)
+        if args.num_threads:
+            torch.set_num_threads(args.num_threads)
+        seed_everything(args.seed, args.torch_deterministic)
+        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
+        torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
+        if self.device.type == "cpu":
+            keep_freed_cpu_memory()
+        self.envs = (make_env(args, args.seed), make_env(args, args.seed + EVAL_SEED_OFFSET))
+        self.flags, self.args = args, resolved
+        self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
+        self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
+        # the logs: TensorBoard (W&B with --track) and config.json; on a terminal a progress bar, else
+        # (Slurm, nohup, --no-progress-bar) CleanRL-style console lines
+        from torch.utils.tensorboard import SummaryWriter
+        resumed_at = self.last_save
+        resolved = {"difficulty": difficulty(self.args.env_id),
+                    **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
+        if self.args.track:
+            import wandb
+            name = os.path.basename(self.dir)
+            wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
+                       config={**vars(self.flags), **resolved}, name=name, id=name, resume="allow", save_code=True)
+        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
+        self.writer = SummaryWriter(self.dir, purge_step=None if resumed_at is None else resumed_at + 1)
+        write_config(self.dir, self.flags, resolved, resumed_at)
+        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
+            table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in resolved.items()}}
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
+        self.bar = tqdm(initial=resumed_at or 0, total=self.args.total_timesteps, unit="step", dynamic_ncols=True,
+                        file=sys.stdout, disable=None if self.args.progress_bar else True)  # None: on a terminal only
+        self.lines, self.started = bool(self.bar.disable), time.time()
+        # the frame-axis tags are logged at frame counts, past the run's step, so a resume's purge drops
+        # them: the checkpoint keeps those past its step and they are logged again
+        self.by_frame = self.checkpoint["by_frame"] if self.checkpoint else []
+        for tag, frames, value in self.by_frame:
+            self.writer.add_scalar(tag, value, frames)
+        self.say(f"run directory: {self.dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
+
+    def __enter__(self) -> "Run":
+        self.previous_handlers = {sig: signal.signal(sig, self.note_stop) for sig in STOP_SIGNALS}
+        return self
+
+    def note_stop(self, signum: int, frame) -> None:  # the loop finishes its step, checkpoints and stops
+        self.stop = signum
+
+    def __exit__(self, error_type, error, traceback) -> None:
+        try:
+            if error_type is None and not self.stop:  # the end of a run is always kept
+                self.save()
+                if self.args.save_model:
+                    model_path = os.path.join(self.dir, f"{self.args.exp_name}.model")
+                    write_model_file(self.state["agent"], self.args, model_path)
+                minutes, seconds = divmod(int(time.time() - self.started), 60)
+                self.say(f"done: global_step={self.progress.global_step}, last eval/episodic_return="
+                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}",
+                         with_bar=True)
+            elif self.stop:
+                print(f"stopped by signal {self.stop}; resume with --resume {self.dir}", file=sys.stderr)
+        finally:
+            for sig, handler in self.previous_handlers.items():
+                signal.signal(sig, handler)
+            self.bar.close()
+            self.writer.close()
+            for env in self.envs:
+                env.close()
+
+    def restore(self, progress, **state):
+        """Registers the loop's counters and what else a checkpoint holds (objects with state_dict(), torch
+        generators; `agent` is what the non-finite guard checks). On --resume it loads them, the global
+        generators and the training env's as the checkpoint left them. Returns the counters."""
+        self.progress, self.state = progress, state
+        if not self.checkpoint:
+            return progress
+        checkpoint, rng, env = self.checkpoint, self.checkpoint["rng"], self.envs[0]
+        for name, value in state.items():
+            if isinstance(value, torch.Generator):
+                value.set_state(rng[name])
+            else:
+                value.load_state_dict(with_run_optimizer_flags(checkpoint[name], value.state_dict()))
+        torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and self.device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded generator
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
+        env.unwrapped.np_random.bit_generator.state = rng["env"]
+        env.action_space.np_random.bit_generator.state = rng["action_space"]
+        if "dmc_task" in rng:
+            env.unwrapped._env.task.random.set_state(tuple(rng["dmc_task"]))
+        self.progress = type(progress)(**checkpoint["run"])
+        return self.progress
+
+    def log(self, values: dict, step: int, video: Optional[list] = None) -> None:
+        """Scalars under their tags at agent step `step`, a `*_by_frame` tag at its frame count (step x action
+        repeat); console lines for episodes (one per PRINT_INTERVAL_S) and evaluations; --capture-video's
+        frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
+        for tag, value in values.items():
+            if tag.endswith("_by_frame"):
+                self.by_frame.append([tag, step * self.args.action_repeat, float(value)])
+            self.writer.add_scalar(tag, float(value), step * self.args.action_repeat if tag.endswith("_by_frame")
+                                   else step)
+        episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
+        if "charts/episodic_return" in values and episode_line_due:
+            self.last_episode_line = time.time()
+            self.say(f"global_step={step}, episodic_return={values['charts/episodic_return']:.1f}")
+        if "eval/episodic_return" in values:
+            self.say(f"global_step={step}, eval/episodic_return={values['eval/episodic_return']:.1f}, "
+                     f"eval_episodes={self.args.eval_episodes}, SPS={self.sps(step):g}", with_bar=True)
+        if video:
+            from moviepy import ImageSequenceClip
+            path = os.path.join("videos", os.path.basename(self.dir), f"eval_{step}.mp4")
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            ImageSequenceClip(video, fps=VIDEO_FPS).write_videofile(path, logger=None)
+            if self.args.track:
+                import wandb
+                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
+
+    def after_updates(self, stats: dict, charts: dict) -> None:
+        """After an agent step's updates (`stats`: the last update's, of an earlier step when this one made
+        none). A non-finite loss stops the run (one host sync per step; a non-finite parameter makes every
+        later loss so). The first learning step in this process starts the SPS clock, since the seed
+        frames' random steps are much faster. Every --log-interval steps the losses are logged with SPS,
+        the frame and update counts and `charts`."""
+        progress, step = self.progress, self.progress.global_step
+        self.sps_origin = self.sps_origin or (time.time(), step - 1)
+        if stats and not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
+            bad = [tag for tag, value in stats.items() if not torch.isfinite(value).all()]
+            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else \
+                "no checkpoint was written"
+            raise NonFiniteError(f"non-finite {', '.join(bad)} at agent step {step} (after {progress.critic_updates} "
+                                 f"gradient updates); non-finite values in: "
+                                 f"{', '.join(non_finite(self.state['agent'].state_dict())) or 'none'}; {kept}")
+        if step % self.args.log_interval == 0:
+            self.log({**stats, **charts, "charts/SPS": self.sps(step), "charts/frames": step * self.args.action_repeat,
+                      "charts/gradient_updates": progress.critic_updates,
+                      "charts/actor_updates": progress.actor_updates}, step)
+
+    def end_step(self, episode_done: bool) -> int:
+        """The end of an agent step. The bar moves on, and a checkpoint is written when a stop signal came or
+        one is due: every --checkpoint-interval agent steps, at the first episode end past each multiple, so
+        that no env state is pending. Returns the stop signal, or 0 to go on."""
+        self.bar.update()
+        step, interval = self.progress.global_step, self.args.checkpoint_interval
+        due = bool(interval) and episode_done and step // interval > (self.last_save or 0) // interval
+        if self.stop or due:
+            self.save()
+        return self.stop
+
+    def save(self) -> None:
+        """The checkpoint: all a resume needs to go on from this step. It is never written over the last
+        good one with a non-finite agent, and the logs up to this step reach the disk before it."""
+        step, env = self.progress.global_step, self.envs[0]
+        saved = {name: value.state_dict() for name, value in self.state.items() if hasattr(value, "state_dict")}
+        if bad := non_finite(saved["agent"]):
+            raise NonFiniteError(f"non-finite values in: {', '.join(bad)} at agent step {step}; "
+                                 f"the last good checkpoint {self.path} is kept")
+        # torch's generators (CUDA's of the training device only), the training env's and its action space's;
+        # the eval env is reseeded at each evaluation, and Python's and NumPy's global generators are never drawn
+        rng = {"torch": torch.get_rng_state(), "env": env.unwrapped.np_random.bit_generator.state,
+               "action_space": env.action_space.np_random.bit_generator.state,
+               **{name: value.get_state() for name, value in self.state.items() if isinstance(value, torch.Generator)}}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        if hasattr(env.unwrapped, "_env"):  # a DMC task has its own RandomState, kept as plain data (weights_only)
+            rng["dmc_task"] = [v.tolist() if isinstance(v, np.ndarray) else v
+                               for v in env.unwrapped._env.task.random.get_state()]
+        self.writer.flush()
+        self.by_frame[:] = [event for event in self.by_frame if event[1] > step]  # those a resume would purge
+        save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(self.flags), **saved,
+                         "rng": rng, "by_frame": self.by_frame, "run": asdict(self.progress)}, self.path)
+        self.last_save = step
+        self.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
+
+    def sps(self, step: int) -> float:
+        since_time, since_step = self.sps_origin or (self.started, 0)
+        return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
+
+    def say(self, line: str, with_bar: bool = False) -> None:
+        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
+        if self.lines:
+            print(line, flush=True)
+        elif with_bar:
+            self.bar.write(line, file=sys.stdout)
+
+
+def new_run_dir(args: Args) -> str:
+    """runs/{--run-name}, or CleanRL's runs/{env_id}__{exp_name}__{seed}__{unix time}. A second run started
+    in the same second gets a suffix, so that two runs never share a directory."""
+    base = os.path.join("runs", args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    run_dir, suffix = base, 1
+    while not args.run_name and os.path.exists(run_dir):
+        suffix += 1
+        run_dir = f"{base}_{suffix}"
+    return run_dir
+
+
+def check_run_dir(run_dir: str, path: str, resuming: bool) -> None:
+    """A run's checkpoint is never overwritten, and an unwritable directory fails now, not at the first checkpoint."""
+    if not resuming and os.path.exists(path):
         raise CheckpointError(f"--run-name {os.path.basename(run_dir)!r}: {run_dir} already holds a checkpoint; "
                               f"continue it with --resume {run_dir}, or choose another name")
-    existing = os.path.abspath(run_dir)  # an unwritable directory fails now, not at the first checkpoint
+    existing = os.path.abspath(run_dir)
     while not os.path.exists(existing):
         existing = os.path.dirname(existing)
     if not (os.path.isdir(existing) and os.access(existing, os.W_OK)):
         raise CheckpointError(f"run directory {run_dir!r} is not writable ({existing} is not a writable directory)")
-    if args.num_threads:
-        torch.set_num_threads(args.num_threads)
-    seed_everything(args.seed, args.torch_deterministic)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
-    torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
-    if device.type == "cpu":
-        keep_freed_cpu_memory()
-    return args, run_dir, checkpoint, device, resolved
 
 
 def seed_everything(seed: int, torch_deterministic: bool) -> None:
@@ -1067,25 +1285,6 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     torch.use_deterministic_algorithms(torch_deterministic, warn_only=True)
     # else deterministic mode fills every new tensor, torch.empty too (replay storage, graph outputs)
     torch.utils.deterministic.fill_uninitialized_memory = False
-
-
-@contextmanager
-def stop_signals():
-    """While the block runs, SIGTERM / SIGINT (pre-emption, Ctrl-C) are noted in the list it gets,
-    so the loop can finish its step, checkpoint and stop."""
-    received = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: received.append(signum))
-                for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield received
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
-
-# -- Logging: TensorBoard (W&B with --track), the progress bar, SPS ----------------------------
-PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
-VIDEO_FPS = 30  # playback rate of the evaluation videos
 
 
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
@@ -1116,123 +1315,7 @@ def git_commit() -> Optional[str]:
     return commit.stdout.strip() + ("+uncommitted" if dirty.stdout.strip() else "")
 
 
-class RunLog:
-    """TensorBoard scalars (and W&B with --track); on a terminal a progress bar, else (Slurm, nohup,
-    --no-progress-bar) CleanRL-style lines: episodes (one per PRINT_INTERVAL_S), evaluations, checkpoints."""
-
-    def __init__(self, args: Args, run_dir: str, resolved: dict, resumed_at: Optional[int]):
-        from torch.utils.tensorboard import SummaryWriter
-        self.run_name, self.track = os.path.basename(run_dir), args.track
-        if args.track:
-            import wandb
-            wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(args), **resolved}, name=self.run_name, id=self.run_name, resume="allow",
-                       save_code=True)
-        # on resume TensorBoard drops what the killed run logged after the checkpoint's step
-        self.writer = SummaryWriter(run_dir, purge_step=None if resumed_at is None else resumed_at + 1)
-        write_config(run_dir, args, resolved, resumed_at)
-        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
-            table = {**vars(args), **{f"resolved_{k}": v for k, v in resolved.items()}}
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                                 "\n".join(f"|{key}|{value}|" for key, value in table.items()))
-        self.progress = tqdm(initial=resumed_at or 0, total=args.total_timesteps, unit="step", dynamic_ncols=True,
-                             file=sys.stdout, disable=None if args.progress_bar else True)  # None: on a terminal only
-        self.lines, self.sps_origin = bool(self.progress.disable), None
-        self.started, self.last_episode_line = time.time(), -math.inf
-        self.say(f"run directory: {run_dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
-
-    def close(self) -> None:
-        self.progress.close()
-        self.writer.close()
-
-    def say(self, line: str, with_bar: bool = False) -> None:
-        """A console line: always without a bar, above the bar only `with_bar` (episodes would flood it)."""
-        if self.lines:
-            print(line, flush=True)
-        elif with_bar:
-            self.progress.write(line, file=sys.stdout)
-
-    def scalars(self, values: dict, step: int, suffix: str = "") -> None:
-        for key, value in values.items():
-            self.writer.add_scalar(key + suffix, float(value), step)
-
-    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
-        self.scalars({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length}, step)
-        if self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S:
-            self.last_episode_line = time.time()
-            self.say(f"global_step={step}, episodic_return={episodic_return:.1f}")
-
-    def start_clock(self, step: int) -> None:
-        """The first learning step in this process starts the SPS clock: the warm-up's random steps are
-        a thousand times faster (the bar's rate is tqdm's moving average, which follows the change)."""
-        if self.sps_origin is None:
-            self.sps_origin = (time.time(), step - 1)
-
-    def sps(self, step: int) -> float:
-        since_time, since_step = self.sps_origin or (self.started, 0)
-        return float(f"{(step - since_step) / max(time.time() - since_time, 1e-9):.3g}")  # 3 digits: 0.42 or 1230
-
-    def losses(self, stats: dict, step: int, **counts) -> None:
-        """The last update's losses as losses/*; SPS and the given counts as charts/*."""
-        self.scalars({**{f"losses/{k}": v for k, v in stats.items()}, "charts/SPS": self.sps(step),
-                      **{f"charts/{k}": v for k, v in counts.items()}}, step)
-
-    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
-        mean = float(np.mean(returns))
-        self.scalars({"eval/episodic_return": mean, "eval/episodic_return_std": float(np.std(returns))}, step)
-        self.say(f"global_step={step}, eval/episodic_return={mean:.1f}, eval_episodes={len(returns)}, "
-                 f"SPS={self.sps(step):g}", with_bar=True)
-        if frames:  # --capture-video: videos/{run_name}/eval_{step}.mp4, to W&B with --track
-            from moviepy import ImageSequenceClip
-            path = os.path.join("videos", self.run_name, f"eval_{step}.mp4")
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            ImageSequenceClip(frames, fps=VIDEO_FPS).write_videofile(path, logger=None)
-            if self.track:
-                import wandb
-                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
-        return mean
-
-    def finish(self, step: int, last_eval: float) -> None:
-        minutes, seconds = divmod(int(time.time() - self.started), 60)
-        self.say(f"done: global_step={step}, last eval/episodic_return={last_eval:.1f}, "
-                 f"wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}", with_bar=True)
-
-
-class FrameRunLog(RunLog):
-    """RunLog with the frame-axis tags (`*_by_frame`, logged at frame counts, past the run's step): a
-    resume purges every step after the checkpoint's, so they are kept in it and logged again."""
-
-    def __init__(self, args: Args, run_dir: str, resolved: dict, checkpoint: Optional[dict]):
-        super().__init__(args, run_dir, resolved, resumed_at=checkpoint["run"]["global_step"] if checkpoint else None)
-        self.action_repeat = args.action_repeat  # frames per agent step
-        self.by_frame = checkpoint.get("by_frame", []) if checkpoint else []
-        for tag, frames, value in self.by_frame:
-            self.scalars({tag: value}, frames)
-
-    def episode(self, episodic_return: float, episodic_length: int, step: int) -> None:
-        super().episode(episodic_return, episodic_length, step)
-        self.scalar_by_frame("charts/episodic_return_by_frame", episodic_return, step * self.action_repeat)
-
-    def evaluation(self, returns: list, step: int, frames: Optional[list] = None) -> float:
-        mean = super().evaluation(returns, step, frames)
-        self.scalar_by_frame("eval/episodic_return_by_frame", mean, step * self.action_repeat)
-        return mean
-
-    def losses(self, stats: dict, step: int, **counts) -> None:
-        super().losses(stats, step, frames=step * self.action_repeat, **counts)
-
-    def scalar_by_frame(self, tag: str, value: float, frames: int) -> None:
-        self.scalars({tag: value}, frames)
-        self.by_frame.append([tag, frames, float(value)])
-
-    def by_frame_after(self, step: int) -> list:
-        """What a checkpoint at env step `step` keeps: the frame-axis values logged past it."""
-        self.by_frame[:] = [event for event in self.by_frame if event[1] > step]
-        return self.by_frame
-
-
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
-CHECKPOINT_NAME = "checkpoint.pt"
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
                    "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
                    "run_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
@@ -1247,113 +1330,27 @@ class NonFiniteError(RuntimeError):
     """A non-finite loss or parameter: the run stops, the last good checkpoint stays."""
 
 
-def agent_state(agent: VisualScaleAC) -> dict:
-    return {**{name: m.state_dict() for name, m in agent.networks().items()},
-            "critic_target": agent.critic_target.state_dict(),
-            **{f"{name}_optimizer": opt.state_dict() for name, opt in agent.optimizers().items()},
-            "initial_params": agent.initial_params, "fau_sum": agent.fau_sum.clone(), "fau_count": agent.fau_count}
+def with_run_optimizer_flags(stored: dict, current: dict) -> dict:
+    """A stored state_dict whose optimizers take this run's implementation flags (`current`'s). Moments
+    and step counts stay the checkpoint's, but --cudagraphs needs capturable Adam whatever it was before."""
+    out = dict(stored)
+    for name, value in current.items():
+        if isinstance(value, dict) and "param_groups" in value:
+            groups = [{**old, **{k: own[k] for k in RUN_OPTIMIZER_FLAGS if k in own}}
+                      for old, own in zip(stored[name]["param_groups"], value["param_groups"])]
+            out[name] = {**stored[name], "param_groups": groups}
+    return out
 
 
-def load_optimizer_state(optimizer: torch.optim.Optimizer, state: dict) -> None:
-    """Moments and step counts from the checkpoint (torch puts a fused Adam's step counts on its
-    parameters' device), implementation flags from this run: --cudagraphs needs capturable Adam."""
-    flags = [{k: group[k] for k in RUN_OPTIMIZER_FLAGS if k in group} for group in optimizer.param_groups]
-    optimizer.load_state_dict(state)
-    for group, own in zip(optimizer.param_groups, flags):
-        group.update(own)
-
-
-def load_agent_state(agent: VisualScaleAC, state: dict) -> None:
-    for name, module in agent.networks().items():
-        module.load_state_dict(state[name])
-    agent.critic_target.load_state_dict(state["critic_target"])
-    for name, opt in agent.optimizers().items():
-        load_optimizer_state(opt, state[f"{name}_optimizer"])
-    with torch.no_grad():
-        for name, tensors in state["initial_params"].items():
-            for mine, stored in zip(agent.initial_params[name], tensors):
-                mine.copy_(stored)
-        agent.fau_sum.copy_(state["fau_sum"])
-    agent.fau_count = state["fau_count"]
-
-
-BUFFER_FIELDS = ("frames", "actions", "rewards", "terminations", "episode_ends", "valid", "positions")
-
-
-def buffer_state(rb: FrameReplayBuffer) -> dict:
-    """The filled part only, copied straight to the host."""
-    return {"ptr": rb.ptr, "size": rb.size, "capacity": rb.capacity,
-            **{k: getattr(rb, k)[: rb.size].to("cpu", copy=True) for k in BUFFER_FIELDS}}
-
-
-def load_buffer_state(rb: FrameReplayBuffer, state: dict) -> None:
-    size, ptr, data = state["size"], state["ptr"], {k: state[k] for k in BUFFER_FIELDS}
-    wrapped = size == state["capacity"] and ptr % state["capacity"] != 0
-    if wrapped and state["capacity"] != rb.max_capacity:  # may grow now: lay the ring out oldest first
-        order = torch.cat([torch.arange(ptr, size), torch.arange(0, ptr)])[-rb.max_capacity:]
-        data = {k: v[order] for k, v in data.items()}
-        size = ptr = len(order)
-    rb.size = 0  # nothing to copy into new storage: the checkpoint's rows follow
-    capacity = max(min(size, rb.max_capacity), rb.capacity) if wrapped else max(state["capacity"], rb.capacity)
-    if capacity != rb.capacity:  # on CUDA the storage is whole from the start
-        rb._allocate(capacity)
-    for k in BUFFER_FIELDS:
-        getattr(rb, k)[:size] = data[k]
-    rb.ptr, rb.size = ptr, size
-    rb.size_tensor.fill_(rb.size)
-
-
-def rng_states(env, measure_rng: torch.Generator, device) -> dict:
-    """torch's generators (CUDA's of the training device only), the measurements' own, the training
-    env's and its action space's (the eval env is reseeded at each evaluation). Python's `random`
-    and NumPy's global generator are never drawn in a run (tested)."""
-    states = {"torch": torch.get_rng_state(), "measure": measure_rng.get_state(),
-              "env": env.unwrapped.np_random.bit_generator.state,
-              "action_space": env.action_space.np_random.bit_generator.state}
-    if device.type == "cuda":
-        states["cuda"] = torch.cuda.get_rng_state(device)
-    if hasattr(env.unwrapped, "_env"):  # a DMC task: its own RandomState
-        states["dmc_task"] = [v.tolist() if isinstance(v, np.ndarray) else v
-                              for v in env.unwrapped._env.task.random.get_state()]  # plain data: weights_only
-    return states
-
-
-def restore_run(checkpoint: dict, agent, rb, env, measure_rng: torch.Generator) -> dict:
-    """Agent, buffer and generators (those of rng_states) as the checkpoint left them; returns its counters."""
-    load_agent_state(agent, checkpoint["agent"])
-    load_buffer_state(rb, checkpoint["buffer"])
-    states = checkpoint["rng"]
-    torch.set_rng_state(states["torch"])
-    measure_rng.set_state(states["measure"])
-    if "cuda" in states and rb.device.type == "cuda":  # a CPU checkpoint on CUDA keeps the seeded generator
-        torch.cuda.set_rng_state(states["cuda"], rb.device)
-    env.unwrapped.np_random.bit_generator.state = states["env"]
-    env.action_space.np_random.bit_generator.state = states["action_space"]
-    if "dmc_task" in states:
-        env.unwrapped._env.task.random.set_state(tuple(states["dmc_task"]))
-    return checkpoint["run"]
-
-
-class Checkpoints:
-    """Every `--checkpoint-interval` env steps at the first episode end past each multiple (no env
-    state pending), and at a stop or the end; never written with a non-finite agent."""
-
-    def __init__(self, args: Args, run_dir: str, global_step: int):
-        self.path, self.interval = os.path.join(run_dir, CHECKPOINT_NAME), args.checkpoint_interval
-        self.last = global_step  # the step of the last save (a resume: the checkpoint's)
-
-    def due(self, global_step: int, episode_done: bool) -> bool:  # past a multiple the last save was not past
-        return bool(self.interval) and episode_done and global_step // self.interval > self.last // self.interval
-
-    def save(self, checkpoint: dict, agent, log: "RunLog") -> None:
-        step = checkpoint["run"]["global_step"]
-        if bad := non_finite_parameters(agent.param_groups()):  # never written over the last good checkpoint
-            raise NonFiniteError(f"non-finite parameters in: {', '.join(bad)} at env step {step}; "
-                                 f"the last good checkpoint {self.path} is kept")
-        log.writer.flush()  # the logs up to this step reach the disk before the checkpoint that covers them
-        save_checkpoint(checkpoint, self.path)
-        self.last = step
-        log.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
+def non_finite(state: dict) -> list:
+    """The entries of a state_dict that hold a non-finite float."""
+    def finite(value) -> bool:
+        if torch.is_tensor(value):
+            return not value.is_floating_point() or bool(torch.isfinite(value).all())
+        if isinstance(value, dict):
+            return all(finite(v) for v in value.values())
+        return all(finite(v) for v in value) if isinstance(value, (list, tuple)) else True
+    return [name for name, value in state.items() if not finite(value)]
 
 
 def save_checkpoint(state: dict, path: str) -> None:
@@ -1388,6 +1385,10 @@ def load_checkpoint(path: str, script: str, device) -> dict:
     found = state.get("script") if isinstance(state, dict) else type(state).__name__
     if found != script:
         raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"--resume {path!r}: checkpoint format {state.get('format', 1)}, written by {script}.py "
+                              f"before 2026-12-24 (docs/changelog.md); this version reads format {CHECKPOINT_FORMAT}: "
+                              "finish that run with the version that wrote it")
     return {**state, "path": path}
 
 
@@ -1405,32 +1406,24 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
                               f"{'; '.join(differ)}")
 
 
-def non_finite_parameters(modules: dict) -> list:
-    return [name for name, params in modules.items() if any(not torch.isfinite(p).all() for p in params)]
-
-
-def check_finite(stats: dict, agent, global_step: int, num_updates: int, checkpoint_path: str) -> None:
-    """Stops the run at the first env step whose last update's outputs are not finite (a non-finite
-    parameter makes every later loss so; a checkpoint checks the parameters themselves)."""
-    if stats and not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
-        bad = [f"losses/{key}" for key, value in agent.logged(stats).items() if not torch.isfinite(value).all()]
-        kept = f"the last good checkpoint {checkpoint_path} is kept" if os.path.exists(checkpoint_path) else \
-            "no checkpoint was written"
-        raise NonFiniteError(f"non-finite {', '.join(bad) or 'update outputs'} at env step {global_step} (after "
-                             f"{num_updates} gradient updates); non-finite parameters in: "
-                             f"{', '.join(non_finite_parameters(agent.param_groups())) or 'none'}; {kept}")
-
-
 # -- Speed: one update as one function (--compile, --cudagraphs); the CPU allocator ------------
-def make_update_step(agent: VisualScaleAC, rb: FrameReplayBuffer, args: Args, with_actor: bool):
-    """`agent.update` (Lines 6-15) as one function of no arguments, so that it can be compiled or
-    captured as a CUDA graph whole."""
+def make_update_step(agent, rb: FrameReplayBuffer, args: Args):
+    """`update(with_actor)`: agent.update (Lines 6-15) on `rb`, each of its two forms one function of no
+    arguments, so that it can be compiled or captured as a CUDA graph whole; plain without the flags. On
+    the CPU each update's activations stay on the heap (updates_on_the_heap)."""
+    steps = {}
+    for with_actor in (False, True):
+        def update_step(with_actor=with_actor) -> dict:
+            return agent.update(rb, with_actor)
 
-    def update_step() -> dict:
-        return agent.update(rb, with_actor)
+        update_step = torch.compile(update_step) if args.compile else update_step
+        steps[with_actor] = CudaGraphed(update_step, key=lambda: rb.version) if args.cudagraphs else update_step
 
-    update_step = torch.compile(update_step) if args.compile else update_step
-    return CudaGraphed(update_step, key=lambda: rb.version) if args.cudagraphs else update_step
+    def update(with_actor: bool) -> dict:
+        with updates_on_the_heap(rb.device):
+            return steps[with_actor]()
+
+    return update
 
 
 class CudaGraphed:
@@ -1495,19 +1488,17 @@ def updates_on_the_heap(device):
 
 
 # -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
-def save_model(agent, path: str, obs_shape, act_dim: int) -> None:
+def write_model_file(agent, args: Args, path: str) -> None:
     """The final encoder, actor and critic alone (no buffer, no optimizer): small, for evaluation or video."""
-    save_checkpoint({"script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": act_dim,
-                     "args": vars(agent.args), "resolved": agent.resolved,
-                     **{name: module.state_dict() for name, module in agent.networks().items()}}, path)
+    obs_shape = (agent.encoder.convs[0].in_channels, FRAME_SIZE, FRAME_SIZE)
+    save_checkpoint({"script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": agent.actor.fc_mu.out_features,
+                     "args": vars(args), **{name: module.state_dict() for name, module in agent.networks().items()}},
+                    path)
 
 
 if __name__ == "__main__":
     try:
-        train(parse_args(sys.argv[1:]))
+        stopped_by = train(parse_args(sys.argv[1:]))
     except (FlagError, CheckpointError, NonFiniteError, RenderingError) as error:  # ours: one line, not a traceback
         sys.exit(f"error: {error}")
-    except KeyboardInterrupt as interrupt:  # SIGTERM / SIGINT: the checkpoint is written
-        signum = interrupt.args[0] if interrupt.args and isinstance(interrupt.args[0], int) else signal.SIGINT
-        print(f"stopped by signal {signum}; resume with --resume", file=sys.stderr)
-        sys.exit(128 + int(signum))
+    sys.exit(128 + stopped_by if stopped_by else 0)  # a stop signal: its checkpoint is written

@@ -391,7 +391,7 @@ def run_throughput(threads, learning: int = 1500):
     out = sac_rr.train(sac_rr.Args(total_timesteps=1000 + learning, learning_starts=1000, **common),
                        run_dir=tempfile.mkdtemp())
     whole = time.perf_counter() - start
-    return raw, loop, (1000 + learning) / whole, out["num_updates"]
+    return raw, loop, (1000 + learning) / whole, out["critic_updates"]
 
 
 def serialized_bytes(state) -> int:

@@ -112,3 +112,27 @@ def assert_console_lines(stdout: str, run_dir, total: int) -> None:
     assert any(line.startswith(f"global_step={total}, eval/episodic_return=") and "SPS=" in line for line in lines)
     assert f"global_step={total}, checkpoint written: runs/{run_dir.name}/checkpoint.pt" in lines
     assert lines[-1].startswith(f"done: global_step={total}, last eval/episodic_return=") and "wall time" in lines[-1]
+
+
+def trained(module, args, run_dir=None) -> dict:
+    """Runs `module.train(args, run_dir)` and returns what its run object holds at the end (train returns
+    only the stop signal): the agent, the buffer, the loop's counters, the resolved Args, the run
+    directory, the checkpoint path and the stop signal; for the pixel script the update schedule too."""
+    runs = []
+
+    class Recorded(module.Run):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            runs.append(self)
+
+    original, module.Run = module.Run, Recorded
+    try:
+        stopped_by = module.train(args, run_dir=run_dir)
+    finally:
+        module.Run = original
+    run = runs[-1]
+    out = {**vars(run.progress), **run.state, "stopped_by": stopped_by, "resolved": vars(run.args), "args": run.args,
+           "run_dir": run.dir, "checkpoint_path": run.path}
+    if "schedule" in run.state:
+        out["adaptive_rr_switch"] = run.state["schedule"].switched_at
+    return out

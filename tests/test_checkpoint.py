@@ -15,7 +15,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import checkpoints_doc_snippet, read_scalars
+from conftest import checkpoints_doc_snippet, read_scalars, trained
 
 COMMON = ["--env-id", "Hopper-v5", "--learning-starts", "200", "--max-episode-steps", "40", "--checkpoint-interval",
           "100", "--hidden-dim", "32", "--batch-size", "32", "--replay-ratio", "4", "--eval-interval", "700",
@@ -171,20 +171,20 @@ def pixel_args(**overrides):
 
 @pytest.mark.slow
 def test_pixel_resume_restores_buffer_and_parameters_exactly(tmp_path, rendering):
-    full = px.train(pixel_args(exp_name="full"))
-    first = px.train(pixel_args(exp_name="part", total_timesteps=50))  # checkpoint at the episode end, step 50
+    full = trained(px, pixel_args(exp_name="full"))
+    first = trained(px, pixel_args(exp_name="part", total_timesteps=50))  # checkpoint at the episode end, step 50
     checkpoint = torch.load(first["checkpoint_path"], weights_only=True)
     assert checkpoint["run"]["global_step"] == 50
     # resuming with nothing left to do gives back exactly what was saved
-    same = px.train(pixel_args(exp_name="part", total_timesteps=50, resume=first["checkpoint_path"]))
+    same = trained(px, pixel_args(exp_name="part", total_timesteps=50, resume=first["checkpoint_path"]))
     for key in px.BUFFER_FIELDS:
         assert torch.equal(getattr(same["buffer"], key)[: same["buffer"].size],
                            getattr(first["buffer"], key)[: first["buffer"].size]), key
     for (name, p), q in zip(same["agent"].encoder.named_parameters(), first["agent"].encoder.parameters()):
         assert torch.equal(p, q), name
     # continuing to 80 ends where the uninterrupted run ended
-    resumed = px.train(pixel_args(exp_name="part", resume=first["checkpoint_path"]))
-    assert resumed["num_updates"] == full["num_updates"] == 50
+    resumed = trained(px, pixel_args(exp_name="part", resume=first["checkpoint_path"]))
+    assert resumed["critic_updates"] == full["critic_updates"] == 50
     for net in ["encoder", "critic", "actor"]:
         for p, q in zip(getattr(resumed["agent"], net).parameters(), getattr(full["agent"], net).parameters()):
             assert torch.equal(p, q), net
@@ -200,14 +200,14 @@ def tiny_sac(**overrides):
 
 
 def test_resume_refuses_another_script_env_or_flags(tmp_path, script_path):
-    out = sac_rr.train(tiny_sac())
+    out = trained(sac_rr, tiny_sac())
     path = out["checkpoint_path"]
     with pytest.raises(sa.CheckpointError, match="written by sac_rr.py, not scaleac_state.py"):
-        sa.train(sa.Args(resume=path, progress_bar=False))
+        trained(sa, sa.Args(resume=path, progress_bar=False))
     with pytest.raises(sac_rr.CheckpointError, match="--env-id 'Walker2d-v5'"):
-        sac_rr.train(tiny_sac(env_id="Walker2d-v5", resume=path))
+        trained(sac_rr, tiny_sac(env_id="Walker2d-v5", resume=path))
     with pytest.raises(sac_rr.CheckpointError, match="--replay-ratio 3"):
-        sac_rr.train(tiny_sac(replay_ratio=3, resume=path))
+        trained(sac_rr, tiny_sac(replay_ratio=3, resume=path))
     # from the command line: one line naming the flag; resumable flags (total steps) may change
     result = subprocess.run([sys.executable, script_path("sac_rr.py"), "--resume", path, "--batch-size", "64"],
                             capture_output=True, text=True, timeout=120)
@@ -223,7 +223,7 @@ def test_resume_refuses_another_script_env_or_flags(tmp_path, script_path):
 def test_the_measurement_generator_is_a_cpu_one(tmp_path):
     """Across devices: the measurement generator's state is a CPU generator's (portable), and a CPU
     run saves no CUDA state."""
-    out = sac_rr.train(tiny_sac())
+    out = trained(sac_rr, tiny_sac())
     state = torch.load(out["checkpoint_path"], weights_only=True)
     assert state["rng"]["measure"].numel() == torch.Generator().get_state().numel() and "cuda" not in state["rng"]
 
@@ -236,7 +236,7 @@ def short_run(script: str):
         module = sac_rr if script == "sac_rr" else sa
         args = module.Args(env_id="InvertedPendulum-v5", total_timesteps=260, learning_starts=200, batch_size=16,
                            hidden_dim=16, eval_interval=0, dormant_interval=0, progress_bar=False, checkpoint_interval=0)
-    return module, args, module.train(args)
+    return module, args, trained(module, args)
 
 
 @pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
@@ -251,9 +251,9 @@ def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script
     shorter = module.Args(**{**vars(args), "total_timesteps": step - 10, "resume": out["run_dir"]})
     with pytest.raises(module.FlagError, match=rf"^--total-timesteps must be at least the checkpoint's global_step "
                                                rf"\({step}\) \(got {step - 10}\)$"):
-        module.train(shorter)
+        trained(module, shorter)
     assert open(path, "rb").read() == before and sorted(os.listdir(out["run_dir"])) == files
-    same = module.train(module.Args(**{**vars(shorter), "total_timesteps": step}))  # nothing left to do: allowed
+    same = trained(module, module.Args(**{**vars(shorter), "total_timesteps": step}))  # nothing left to do: allowed
     assert same["buffer"].size == out["buffer"].size
 
 
@@ -273,7 +273,7 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     assert config["flags"] == json.loads(json.dumps(vars(args))) and config["resumes"] == []
     assert config["resolved"] == json.loads(json.dumps(out["resolved"])) and config["resolved"]
     step = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
-    module.train(module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
+    trained(module, module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
     with open(path) as f:
         resumed = json.load(f)
     assert resumed["flags"]["total_timesteps"] == step + 10
@@ -301,7 +301,7 @@ def test_a_run_never_draws_from_pythons_or_numpys_global_generator(module, monke
         args = module.Args(env_id="cartpole-swingup", total_timesteps=260, learning_starts=200, batch_size=16,
                            hidden_dim=16, eval_interval=30, eval_episodes=1, dormant_interval=20, progress_bar=False,
                            max_episode_steps=30, checkpoint_interval=50, **extra)
-    module.train(args, run_dir=str(tmp_path / "run"))
+    trained(module, args, run_dir=str(tmp_path / "run"))
     assert random.getstate() == seeded["python"]
     now, then = np.random.get_state(), seeded["numpy"]
     assert now[0] == then[0] and np.array_equal(now[1], then[1]) and now[2:] == then[2:]
@@ -340,7 +340,7 @@ def test_a_save_killed_mid_write_leaves_the_previous_checkpoint(tmp_path, monkey
 
 
 def test_full_disk_is_a_clear_error_and_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
-    out = sac_rr.train(tiny_sac())
+    out = trained(sac_rr, tiny_sac())
     before = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
 
     def disk_full(obj, f):
@@ -349,7 +349,7 @@ def test_full_disk_is_a_clear_error_and_keeps_the_previous_checkpoint(tmp_path, 
     with monkeypatch.context() as patch:
         patch.setattr(sac_rr.torch, "save", disk_full)
         with pytest.raises(sac_rr.CheckpointError, match="No space left on device.*previous checkpoint, if any, is intact"):
-            sac_rr.train(tiny_sac(total_timesteps=300, resume=out["checkpoint_path"]))
+            trained(sac_rr, tiny_sac(total_timesteps=300, resume=out["checkpoint_path"]))
     assert torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"] == before
     assert not os.path.exists(out["checkpoint_path"] + ".tmp")
 
@@ -357,7 +357,7 @@ def test_full_disk_is_a_clear_error_and_keeps_the_previous_checkpoint(tmp_path, 
 def test_unwritable_run_directory_fails_before_any_work(tmp_path):
     (tmp_path / "runs").write_text("a file where the runs directory should be")
     with pytest.raises(sac_rr.CheckpointError, match="not writable"):
-        sac_rr.train(tiny_sac())
+        trained(sac_rr, tiny_sac())
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa])
@@ -380,7 +380,7 @@ def test_an_injected_nan_stops_the_run(monkeypatch, module):
     if module is sa:
         args.update(num_critics=3)
     with pytest.raises(module.NonFiniteError) as error:
-        module.train(module.Args(**args))
+        trained(module, module.Args(**args))
     message = str(error.value)
     assert "at env step 245" in message and "losses/qf_loss" in message and "last good checkpoint" in message
     assert "fc" not in message and ("critic" in message or "qf" in message)
@@ -392,7 +392,7 @@ def test_an_injected_nan_stops_the_run(monkeypatch, module):
 
 
 def test_save_model_is_small_and_loads_for_evaluation(tmp_path):
-    out = sa.train(sa.Args(env_id="Hopper-v5", total_timesteps=230, learning_starts=200, batch_size=16, hidden_dim=16,
+    out = trained(sa, sa.Args(env_id="Hopper-v5", total_timesteps=230, learning_starts=200, batch_size=16, hidden_dim=16,
                            num_critics=3, replay_ratio=2, eval_interval=0, dormant_interval=0, progress_bar=False,
                            save_model=True, exp_name="saved"))
     model_path = os.path.join(out["run_dir"], "saved.model")
@@ -403,13 +403,13 @@ def test_save_model_is_small_and_loads_for_evaluation(tmp_path):
         assert torch.equal(p, q)
     returns = sa.evaluate(actor, sa.make_env("Hopper-v5", 0), 1, seed=0)
     assert np.isfinite(returns[0])
-    actor2, _ = load_model(sac_rr, os.path.join(sac_rr.train(tiny_sac(save_model=True, exp_name="m"))["run_dir"],
+    actor2, _ = load_model(sac_rr, os.path.join(trained(sac_rr, tiny_sac(save_model=True, exp_name="m"))["run_dir"],
                                                 "m.model"))
     assert np.isfinite(sac_rr.evaluate(actor2, sac_rr.make_env("Hopper-v5", 0), 1, seed=0)[0])
 
 
 def test_a_pixel_model_file_loads_with_the_documented_code(tmp_path, rendering):
-    out = px.train(pixel_args(total_timesteps=40, save_model=True, exp_name="saved"))
+    out = trained(px, pixel_args(total_timesteps=40, save_model=True, exp_name="saved"))
     agent = checkpoints_doc_snippet()["load_pixel_model"](os.path.join(out["run_dir"], "saved.model"))
     for name, network in agent.networks().items():
         for p, q in zip(network.parameters(), out["agent"].networks()[name].parameters()):
@@ -419,7 +419,7 @@ def test_a_pixel_model_file_loads_with_the_documented_code(tmp_path, rendering):
 
 
 def test_checkpoint_size_per_transition(tmp_path):
-    out = sac_rr.train(tiny_sac(total_timesteps=2000, learning_starts=1999))
+    out = trained(sac_rr, tiny_sac(total_timesteps=2000, learning_starts=1999))
     size = os.path.getsize(out["checkpoint_path"])
     per_transition = (2 * 11 + 3 + 2) * 4  # obs, next obs, action, reward, termination (float32)
     assert 2000 * per_transition <= size <= 2000 * per_transition + 3_000_000  # + networks and optimizer state

@@ -11,7 +11,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, fill_state_buffer
+from conftest import fill_pixel_buffer, fill_state_buffer, trained
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 CUDA = torch.device("cuda")
@@ -129,10 +129,10 @@ def test_an_update_makes_no_host_synchronisation(name):
 def test_short_cudagraphs_runs(tmp_path):
     common = dict(env_id="InvertedPendulum-v5", total_timesteps=600, learning_starts=300, batch_size=64,
                   eval_interval=300, dormant_interval=300, progress_bar=False, log_interval=100, cudagraphs=True)
-    out = sac_rr.train(sac_rr.Args(replay_ratio=2, **common), run_dir=str(tmp_path / "sac"))
-    assert out["num_updates"] == 2 * 300
+    out = trained(sac_rr, sac_rr.Args(replay_ratio=2, **common), run_dir=str(tmp_path / "sac"))
+    assert out["critic_updates"] == 2 * 300
     assert_trained(out["agent"], out["agent"].initial_params)
-    out = sa.train(sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
+    out = trained(sa, sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
     assert out["critic_updates"] == 4 * 300
     assert_trained(out["agent"], out["agent"].initial_params)
 
@@ -163,8 +163,8 @@ def test_resume_with_cudagraphs_from_an_eager_checkpoint(tmp_path):
     common = dict(env_id="InvertedPendulum-v5", learning_starts=300, batch_size=64, eval_interval=0,
                   dormant_interval=0, progress_bar=False, log_interval=100)
     for module, name in ((sac_rr, "sac"), (sa, "scaleac")):
-        first = module.train(module.Args(total_timesteps=400, **common), run_dir=str(tmp_path / name))
-        resumed = module.train(module.Args(total_timesteps=500, resume=first["checkpoint_path"], cudagraphs=True,
+        first = trained(module, module.Args(total_timesteps=400, **common), run_dir=str(tmp_path / name))
+        resumed = trained(module, module.Args(total_timesteps=500, resume=first["checkpoint_path"], cudagraphs=True,
                                            **common))
         optimizers = [resumed["agent"].q_optimizer, resumed["agent"].actor_optimizer]
         assert all(group["capturable"] for opt in optimizers for group in opt.param_groups)

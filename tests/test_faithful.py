@@ -16,7 +16,7 @@ import torch.nn.functional as F
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import ROOT, checkpoints_doc_snippet, fill_pixel_buffer, read_scalars
+from conftest import ROOT, checkpoints_doc_snippet, fill_pixel_buffer, read_scalars, trained
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 from timeline import reset_steps  # noqa: E402  train's reset bookkeeping, as the timeline figure replays it
@@ -64,8 +64,8 @@ def last_value(scalars, tag, step):
 def test_state_measurements_at_an_sp_step_see_the_agent_before_sp():
     common = dict(total_timesteps=200, shrink_perturb_interval=200, dormant_interval=200, eval_interval=200,
                   eval_episodes=1, shrink_perturb_networks="critic+actor")
-    with_sp = sa.train(state_args(sa, **common))
-    without = sa.train(state_args(sa, **common, shrink_perturb=False))
+    with_sp = trained(sa, state_args(sa, **common))
+    without = trained(sa, state_args(sa, **common, shrink_perturb=False))
     assert with_sp["shrink_perturb_steps"] == [200]
     a, b = read_scalars(with_sp["run_dir"]), read_scalars(without["run_dir"])
     for tag in ["dormant/critic", "dormant/actor", "eval/episodic_return"]:
@@ -83,8 +83,8 @@ def test_state_measurements_at_an_sp_step_see_the_agent_before_sp():
 
 def test_sac_measurements_at_a_reset_step_see_the_agent_before_the_reset():
     common = dict(total_timesteps=200, dormant_interval=200, eval_interval=200, eval_episodes=1)
-    with_reset = sac_rr.train(state_args(sac_rr, **common, reset_interval=50, reset_check_interval=200))
-    without = sac_rr.train(state_args(sac_rr, **common))
+    with_reset = trained(sac_rr, state_args(sac_rr, **common, reset_interval=50, reset_check_interval=200))
+    without = trained(sac_rr, state_args(sac_rr, **common))
     assert with_reset["reset_steps"] == [200]
     a, b = read_scalars(with_reset["run_dir"]), read_scalars(without["run_dir"])
     for tag in ["dormant/critic", "dormant/actor", "eval/episodic_return"]:
@@ -103,8 +103,8 @@ def test_sac_measurements_at_a_reset_step_see_the_agent_before_the_reset():
 def test_pixel_measurements_at_an_sp_step_see_the_agent_before_sp(rendering):
     common = dict(total_timesteps=50, shrink_perturb_interval=50, dormant_interval=50, eval_interval=50,
                   eval_episodes=1)
-    with_sp = px.train(pixel_args(**common))
-    without = px.train(pixel_args(**common, shrink_perturb=False))
+    with_sp = trained(px, pixel_args(**common))
+    without = trained(px, pixel_args(**common, shrink_perturb=False))
     assert with_sp["shrink_perturb_steps"] == [50]
     a, b = read_scalars(with_sp["run_dir"]), read_scalars(without["run_dir"])
     for tag in ["dormant/encoder", "dormant/critic", "dormant/actor", "eval/episodic_return"]:
@@ -118,9 +118,9 @@ def test_pixel_measurements_at_an_sp_step_see_the_agent_before_sp(rendering):
 # ------------------------------------------------------------------------------------------
 def test_state_scripts_measuring_leaves_the_run_bit_identical():
     for module, extra in [(sa, dict(shrink_perturb_interval=60)), (sac_rr, dict(reset_interval=60, reset_check_interval=30))]:
-        quiet = module.train(state_args(module, **extra))
-        busy = module.train(state_args(module, **extra, dormant_interval=30, eval_interval=70, eval_episodes=1))
-        other = module.train(state_args(module, **extra, dormant_interval=50, eval_interval=40, eval_episodes=2))
+        quiet = trained(module, state_args(module, **extra))
+        busy = trained(module, state_args(module, **extra, dormant_interval=30, eval_interval=70, eval_episodes=1))
+        other = trained(module, state_args(module, **extra, dormant_interval=50, eval_interval=40, eval_episodes=2))
         assert "dormant/critic" in read_scalars(busy["run_dir"])
         assert_same_params(params_of(quiet["agent"]), params_of(busy["agent"]))
         assert_same_params(params_of(quiet["agent"]), params_of(other["agent"]))
@@ -128,8 +128,8 @@ def test_state_scripts_measuring_leaves_the_run_bit_identical():
 
 @pytest.mark.slow
 def test_pixel_measuring_leaves_the_run_bit_identical(rendering):
-    quiet = px.train(pixel_args(shrink_perturb_interval=45))
-    busy = px.train(pixel_args(shrink_perturb_interval=45, dormant_interval=20, eval_interval=30, eval_episodes=1))
+    quiet = trained(px, pixel_args(shrink_perturb_interval=45))
+    busy = trained(px, pixel_args(shrink_perturb_interval=45, dormant_interval=20, eval_interval=30, eval_episodes=1))
     assert "dormant/critic_before_shrink_perturb" in read_scalars(busy["run_dir"])
     assert_same_params(params_of(quiet["agent"]), params_of(busy["agent"]))
 
@@ -140,18 +140,18 @@ def test_pixel_measuring_leaves_the_run_bit_identical(rendering):
 def test_sr_sac_resets_at_the_first_check_after_the_interval_passed():
     # 2 updates per step from step 201: 20 updates by step 210 (not > 25), 40 by step 220: reset,
     # count restarts; 20 by 230, 40 by 240: reset; ... as SR-SAC's code with its 10-step eval interval
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=300, learning_starts=200, reset_interval=25,
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=300, learning_starts=200, reset_interval=25,
                                   reset_check_interval=10))
     assert out["reset_steps"] == [220, 240, 260, 280, 300]
     assert out["reset_at_updates"] == [40, 80, 120, 160, 200]
 
 
 def test_exact_reset_schedule_follows_multiples_of_the_interval():
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=230, learning_starts=200, replay_ratio=3, reset_interval=7,
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=230, learning_starts=200, replay_ratio=3, reset_interval=7,
                                   reset_check_interval=0))
     # 3 updates per step: the steps whose updates reach 7, 14, 21, ... (update counts 9, 15, 21, ...)
     assert out["reset_at_updates"] == [9, 15, 21, 30, 36, 42, 51, 57, 63, 72, 78, 84]
-    assert out["num_updates"] == 90
+    assert out["critic_updates"] == 90
 
 
 def sr_sac_reset_steps(replay_ratio: int, start_training: int, last_step: int, reset_interval: int = 2_560_000,
@@ -203,7 +203,7 @@ def test_sr_sac_reset_points_in_a_run_equal_the_reference_loops(env_id, loop):
     """Real runs, scaled down (RR 4, 80 updates = 20 env steps, checks every 10 steps, 30 random
     steps): DMC resets where SR-SAC's loop does (50, 80, 110), MuJoCo where REDQ's loop with
     SR-SAC's rule does (60, 90, 120)."""
-    out = sac_rr.train(state_args(sac_rr, env_id=env_id, total_timesteps=120, learning_starts=30, replay_ratio=4,
+    out = trained(sac_rr, state_args(sac_rr, env_id=env_id, total_timesteps=120, learning_starts=30, replay_ratio=4,
                                   reset_interval=80, reset_check_interval=10))
     first_update_step = 30 if loop == "SR-SAC's" else 31
     expected = sr_sac_reset_steps(4, start_training=30, last_step=120, reset_interval=80, eval_interval=10,
@@ -224,12 +224,12 @@ def test_sac_policy_update_interval_follows_redq(monkeypatch):
             return _original(self, *a, **k)
 
         monkeypatch.setattr(sac_rr.SAC, name, counted)
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=202, learning_starts=200, replay_ratio=10,
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=202, learning_starts=200, replay_ratio=10,
                                   policy_update_interval=4))
-    assert out["num_updates"] == 20 and out["actor_updates"] == 6  # after critic updates 4, 8, 10 of each step
+    assert out["critic_updates"] == 20 and out["actor_updates"] == 6  # after critic updates 4, 8, 10 of each step
     positions = [calls[:i].count("update_critic") for i, c in enumerate(calls) if c == "update_actor"]
     assert positions == [4, 8, 10, 14, 18, 20]
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=202, learning_starts=200, replay_ratio=3))
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=202, learning_starts=200, replay_ratio=3))
     assert out["actor_updates"] == 6  # the default: SAC's actor update after every critic update
 
 
@@ -254,9 +254,9 @@ def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
     # the run uses what suite_defaults resolves (a stand-in resolves 37 for the 10000 above, checked there)
     resolve = sac_rr.suite_defaults
     monkeypatch.setattr(sac_rr, "suite_defaults", lambda args: {**resolve(args), "learning_starts": 37})
-    out = sac_rr.train(state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=40, learning_starts=None,
+    out = trained(sac_rr, state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=40, learning_starts=None,
                                   batch_size=16, replay_ratio=1))
-    assert out["num_updates"] == 3 and out["resolved"]["learning_starts"] == 37
+    assert out["critic_updates"] == 3 and out["resolved"]["learning_starts"] == 37
     assert out["agent"].target_entropy == -0.5
 
 
@@ -264,7 +264,7 @@ def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
 def test_sac_actor_q_follows_the_suites_codebase(env_id, expected, tmp_path):
     """SAC's actor loss: the critics' mean on MuJoCo (REDQ's code), their min on DMC (SR-SAC's);
     the run uses it and logs it with the resolved hyperparameters; the flag overrides it."""
-    out = sac_rr.train(state_args(sac_rr, env_id=env_id, total_timesteps=102, learning_starts=100, replay_ratio=1),
+    out = trained(sac_rr, state_args(sac_rr, env_id=env_id, total_timesteps=102, learning_starts=100, replay_ratio=1),
                        run_dir=str(tmp_path / "run"))
     assert out["resolved"]["actor_q"] == out["agent"].actor_q == expected
     from tbparse import SummaryReader
@@ -312,13 +312,13 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
             log_std = net(obs)[1]
             assert torch.allclose(log_std, expected(raw)) and log_std.min() < -5 and log_std.max() > 1
     # a run uses the resolved style, and a saved model keeps it
-    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=110, learning_starts=100,
+    out = trained(module, state_args(module, env_id="cartpole-swingup", total_timesteps=110, learning_starts=100,
                                   save_model=True))
     assert out["agent"].actor.style == "sr-sac" and out["resolved"]["network_style"] == "sr-sac"
     load_model = checkpoints_doc_snippet()["load_model"]
     actor, _ = load_model(module, os.path.join(out["run_dir"], f"{out['agent'].args.exp_name}.model"))
     assert actor.style == "sr-sac"
-    assert module.train(state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.style == "redq"
+    assert trained(module, state_args(module, total_timesteps=110, learning_starts=100))["agent"].actor.style == "redq"
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
@@ -330,7 +330,7 @@ def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering
     calls, real = [], getattr(module, resolver)
     monkeypatch.setattr(module, resolver, lambda args: calls.append(args.env_id) or real(args))
     args = pixel_args(total_timesteps=45) if module is px else state_args(module, total_timesteps=110)
-    out = module.train(args, run_dir=str(tmp_path / "run"))
+    out = trained(module, args, run_dir=str(tmp_path / "run"))
     expected = real(args)
     assert len(calls) == 1 and {key: out["resolved"][key] for key in expected} == expected
 
@@ -342,7 +342,7 @@ def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path
     durations = []
     real = px.std_schedule
     monkeypatch.setattr(px, "std_schedule", lambda step, duration, *a: durations.append(duration) or real(step, 90))
-    out = px.train(pixel_args(total_timesteps=45, env_id="cartpole-swingup"), run_dir=str(tmp_path / "run"))
+    out = trained(px, pixel_args(total_timesteps=45, env_id="cartpole-swingup"), run_dir=str(tmp_path / "run"))
     assert set(durations) == {100_000} and len(durations) == 45  # cartpole-swingup is easy: 100k; every step
     agent = out["agent"]
     assert float(agent.std) == pytest.approx(real(45, 90))  # 0.55
@@ -476,7 +476,7 @@ def record_around_events(monkeypatch, module, train_seed):
                                              ("cartpole-swingup", {"critic", "critic_target", "actor"})])
 def test_state_sp_in_a_run_moves_only_the_resolved_networks_at_multiples_of_t_r(monkeypatch, env_id, touched):
     after, before_next = record_around_events(monkeypatch, sa, train_seed=1)
-    out = sa.train(state_args(sa, env_id=env_id, total_timesteps=100, learning_starts=20, shrink_perturb_interval=30,
+    out = trained(sa, state_args(sa, env_id=env_id, total_timesteps=100, learning_starts=20, shrink_perturb_interval=30,
                               policy_update_interval=1))
     agent, alpha = out["agent"], 0.8
     initial = {"actor": agent.initial_params["actor"], "critic": agent.initial_params["qf"],
@@ -498,7 +498,7 @@ def test_state_sp_in_a_run_moves_only_the_resolved_networks_at_multiples_of_t_r(
 @pytest.mark.slow
 def test_pixel_sp_in_a_run_moves_encoder_critic_actor_at_multiples_of_t_r(monkeypatch, rendering):
     after, before_next = record_around_events(monkeypatch, px, train_seed=1)
-    out = px.train(pixel_args(total_timesteps=55, learning_starts=20, shrink_perturb_interval=25,
+    out = trained(px, pixel_args(total_timesteps=55, learning_starts=20, shrink_perturb_interval=25,
                               shrink_perturb_networks="encoder+critic"))
     agent = out["agent"]
     for step in range(21, 55):
@@ -514,7 +514,7 @@ def test_pixel_sp_in_a_run_moves_encoder_critic_actor_at_multiples_of_t_r(monkey
 
 def test_sac_reset_in_a_run_happens_only_at_its_steps(monkeypatch):
     after, before_next = record_around_events(monkeypatch, sac_rr, train_seed=1)
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=100, learning_starts=20, reset_interval=30,
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=100, learning_starts=20, reset_interval=30,
                                   reset_check_interval=20))
     assert out["reset_steps"] == [40, 60, 80, 100]
     agent = out["agent"]
@@ -537,7 +537,7 @@ def test_state_updates_consume_amplitude_scaled_minibatches(monkeypatch, amplitu
         return original(self, data, *a, **k)
 
     monkeypatch.setattr(sa.ScaleAC, "update_critic", recording)
-    out = sa.train(state_args(sa, total_timesteps=110, learning_starts=100, amplitude_scaling=amplitude_scaling,
+    out = trained(sa, state_args(sa, total_timesteps=110, learning_starts=100, amplitude_scaling=amplitude_scaling,
                               ras_low=low, ras_high=high))
     rb = out["buffer"]
     stored_actions = rb.actions[: rb.size]
@@ -623,7 +623,7 @@ def test_state_target_critics_are_redrawn_uniformly_for_every_update(monkeypatch
         return original(self, obs, action, members)
 
     monkeypatch.setattr(sa.EnsembleCritic, "forward", recording)
-    out = sa.train(state_args(sa, total_timesteps=120, learning_starts=20, num_critics=5, num_min_critics=2,
+    out = trained(sa, state_args(sa, total_timesteps=120, learning_starts=20, num_critics=5, num_min_critics=2,
                               replay_ratio=20, batch_size=8, hidden_dim=8, shrink_perturb=False))
     assert len(draws) == out["critic_updates"] == 2000  # one draw per critic update
     counts = subset_counts(draws, 5, 2)
@@ -804,7 +804,7 @@ def test_dormant_scores_of_signed_activations_by_hand():
 # Termination versus truncation
 # ------------------------------------------------------------------------------------------
 def test_state_loop_terminations_and_truncations():
-    out = sa.train(state_args(sa, total_timesteps=400, learning_starts=399, max_episode_steps=25))
+    out = trained(sa, state_args(sa, total_timesteps=400, learning_starts=399, max_episode_steps=25))
     rb, agent = out["buffer"], out["agent"]
     obs, next_obs = rb.obs[: rb.size].numpy(), rb.next_obs[: rb.size].numpy()
     terminations = rb.terminations[: rb.size].numpy()
@@ -831,7 +831,7 @@ def test_state_dmc_wrapper_terminal_versus_time_limit(module):
     assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.LAST, 2.0, 1.0, obs))[1:] == (2.0, False, True)
     assert env.time_step_to_gym(dm_env.TimeStep(dm_env.StepType.MID, 2.0, 1.0, obs))[1:] == (2.0, False, False)
     # the real time limit (discount 1) ends as a truncation, which the state loop stores as not terminated
-    out = module.train(state_args(module, env_id="cartpole-swingup", total_timesteps=60, learning_starts=59,
+    out = trained(module, state_args(module, env_id="cartpole-swingup", total_timesteps=60, learning_starts=59,
                                   max_episode_steps=20))
     rb = out["buffer"]
     assert rb.terminations[: rb.size].sum() == 0
@@ -892,7 +892,7 @@ def test_pixel_loop_terminations_and_truncations(monkeypatch, rendering):
         return env
 
     monkeypatch.setattr(px, "make_env", make_env)
-    out = px.train(pixel_args(total_timesteps=30, learning_starts=29, max_episode_steps=10, n_step=3))
+    out = trained(px, pixel_args(total_timesteps=30, learning_starts=29, max_episode_steps=10, n_step=3))
     rb = out["buffer"]
     ends = rb.episode_ends[: rb.size].nonzero().flatten().tolist()
     terms = rb.terminations[: rb.size].nonzero().flatten().tolist()
@@ -940,7 +940,7 @@ def test_sac_after_reset_dormant_is_a_fresh_agents_on_the_same_sample(monkeypatc
     initial parameters on the same replay sample (and the *_before_reset ones those of the agent
     before the reset)."""
     calls = recorded_dormant(sac_rr, sac_rr.SAC, monkeypatch)
-    out = sac_rr.train(state_args(sac_rr, total_timesteps=160, learning_starts=100, replay_ratio=2, reset_interval=50,
+    out = trained(sac_rr, state_args(sac_rr, total_timesteps=160, learning_starts=100, replay_ratio=2, reset_interval=50,
                                   reset_check_interval=30, dormant_interval=1000))
     assert out["reset_steps"] == [150] and len(calls) == 2  # the pair at the reset, nothing else measured
     (before_params, data, before), (after_params, data_after, after) = calls
@@ -957,7 +957,7 @@ def test_state_after_shrink_perturb_dormant_is_that_of_the_lerped_parameters(mon
     """dormant/*_after_shrink_perturb equals the ratios of the parameters alpha theta + (1 - alpha)
     theta_0, computed here from the parameters recorded just before the event, on the same sample."""
     calls = recorded_dormant(sa, sa.ScaleAC, monkeypatch)
-    out = sa.train(state_args(sa, total_timesteps=130, learning_starts=100, replay_ratio=2, num_critics=3,
+    out = trained(sa, state_args(sa, total_timesteps=130, learning_starts=100, replay_ratio=2, num_critics=3,
                               shrink_perturb_interval=120, shrink_perturb_alpha=0.8,
                               shrink_perturb_networks="critic+actor", dormant_interval=1000))
     assert out["shrink_perturb_steps"] == [120] and len(calls) == 2

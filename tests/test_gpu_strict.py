@@ -21,7 +21,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, fill_state_buffer
+from conftest import fill_pixel_buffer, fill_state_buffer, trained
 from test_checkpoint import agent_tensors
 
 CUDA = torch.cuda.is_available()
@@ -100,7 +100,7 @@ def test_two_runs_with_one_seed_are_equal_bit_for_bit(name, tmp_path, request):
     module = MODULES[name]
     if module is px:  # the state scripts do not render
         request.getfixturevalue("rendering")
-    outs = [module.train(short_run_args(module, cuda=CUDA), run_dir=str(tmp_path / str(i))) for i in range(2)]
+    outs = [trained(module, short_run_args(module, cuda=CUDA), run_dir=str(tmp_path / str(i))) for i in range(2)]
     first, second = (agent_tensors(out["checkpoint_path"]) for out in outs)
     assert first[0].keys() == second[0].keys()
     for key in first[0]:
@@ -179,7 +179,7 @@ def test_peak_memory_of_the_replay_buffers():
 @pytest.mark.parametrize("first, then", [(False, True), (True, False)], ids=["cpu-to-cuda", "cuda-to-cpu"])
 def test_resume_across_devices(first, then, tmp_path):
     args = short_run_args(sa, cuda=first, checkpoint_interval=0)
-    out = sa.train(args, run_dir=str(tmp_path / "run"))
-    resumed = sa.train(short_run_args(sa, cuda=then, total_timesteps=180, resume=out["checkpoint_path"]))
+    out = trained(sa, args, run_dir=str(tmp_path / "run"))
+    resumed = trained(sa, short_run_args(sa, cuda=then, total_timesteps=180, resume=out["checkpoint_path"]))
     assert resumed["critic_updates"] == 2 * (180 - 100)
     assert next(resumed["agent"].qf.parameters()).device.type == ("cuda" if then else "cpu")

@@ -4,6 +4,8 @@ None may happen inside an update, and at most one per env step outside them (the
 at the last update's losses) on a step that logs, measures, evaluates and checkpoints nothing."""
 import pytest
 import torch
+
+from conftest import trained
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import sac_rr
@@ -63,7 +65,7 @@ def count_reads(module, args, monkeypatch) -> tuple:
     monkeypatch.setattr(module, "make_update_step", counted_make_update_step)
     monkeypatch.setattr(module, "make_env", make_env)
     with counter:
-        module.train(args)
+        trained(module, args)
     learning = [b - a for a, b in zip(per_step, per_step[1:])][args.learning_starts:]
     return counter.inside, learning, len(updates)
 

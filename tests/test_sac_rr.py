@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import sac_rr
-from conftest import assert_console_lines, read_scalars
+from conftest import assert_console_lines, read_scalars, trained
 
 
 def tiny_args(**overrides):
@@ -156,8 +156,8 @@ def test_replay_ratio_counts_updates_and_none_before_learning_starts(monkeypatch
         return original(self, batch_size)
 
     monkeypatch.setattr(sac_rr.ReplayBuffer, "sample", recording_sample)
-    out = sac_rr.train(tiny_args(total_timesteps=260, learning_starts=250, replay_ratio=replay_ratio))
-    assert out["num_updates"] == 10 * replay_ratio
+    out = trained(sac_rr, tiny_args(total_timesteps=260, learning_starts=250, replay_ratio=replay_ratio))
+    assert out["critic_updates"] == 10 * replay_ratio
     # the buffer holds one transition per env step: sizes are the env steps at which updates ran
     steps, counts = np.unique(buffer_sizes, return_counts=True)
     assert steps.tolist() == list(range(251, 261))
@@ -173,7 +173,7 @@ def hopper_is_healthy(obs):
 
 
 def test_truncation_and_termination_gymnasium():
-    out = sac_rr.train(tiny_args(total_timesteps=400, learning_starts=399, max_episode_steps=25))
+    out = trained(sac_rr, tiny_args(total_timesteps=400, learning_starts=399, max_episode_steps=25))
     rb, agent = out["buffer"], out["agent"]
     obs, next_obs = rb.obs[: rb.size].numpy(), rb.next_obs[: rb.size].numpy()
     terminations = rb.terminations[: rb.size].numpy()
@@ -210,11 +210,11 @@ def test_dmc_time_step_mapping():
 
 
 def test_dmc_time_limit_is_a_truncation():
-    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=100, learning_starts=99))
+    out = trained(sac_rr, tiny_args(env_id="cartpole-swingup", total_timesteps=100, learning_starts=99))
     rb, agent = out["buffer"], out["agent"]
     # DMC episodes end only by the 1000-step limit: nothing terminates within 100 steps ...
     assert rb.terminations[: rb.size].sum() == 0
-    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=60, learning_starts=59, max_episode_steps=20))
+    out = trained(sac_rr, tiny_args(env_id="cartpole-swingup", total_timesteps=60, learning_starts=59, max_episode_steps=20))
     rb = out["buffer"]
     # ... and a time-limit end is stored as a truncation whose s' is the final state, not the reset state
     assert rb.terminations[: rb.size].sum() == 0
@@ -290,7 +290,7 @@ def test_smoke_cli_hopper(tmp_path, script_path):
 @pytest.mark.slow
 def test_smoke_dmc_with_video(tmp_path, monkeypatch, rendering):
     monkeypatch.chdir(tmp_path)
-    out = sac_rr.train(tiny_args(env_id="cartpole-swingup", total_timesteps=300, learning_starts=250, replay_ratio=2,
+    out = trained(sac_rr, tiny_args(env_id="cartpole-swingup", total_timesteps=300, learning_starts=250, replay_ratio=2,
                                  reset_interval=40, reset_check_interval=0, eval_interval=300, eval_episodes=1, dormant_interval=300,
                                  max_episode_steps=50, capture_video=True))
     scalars = read_scalars(out["run_dir"])
@@ -309,7 +309,7 @@ def test_sac_learns_inverted_pendulum():
     for every seed at 5000 and 6000. Hidden width 128: a quarter of the FLOPs of 256."""
     args = sac_rr.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=6000, learning_starts=1000, replay_ratio=4,
                        hidden_dim=128, eval_interval=6000, eval_episodes=5, dormant_interval=0, progress_bar=False)
-    out = sac_rr.train(args)
+    out = trained(sac_rr, args)
     assert out["last_eval"] >= 500.0
 
 
@@ -375,7 +375,7 @@ def test_one_precision_for_matmuls_and_convolutions(tmp_path):
     defaults = torch.backends.cuda.matmul.allow_tf32, torch.backends.cudnn.allow_tf32
     try:
         for tf32 in (True, False):
-            sac_rr.train(tiny_args(total_timesteps=20, learning_starts=10, batch_size=8, tf32=tf32),
+            trained(sac_rr, tiny_args(total_timesteps=20, learning_starts=10, batch_size=8, tf32=tf32),
                          run_dir=str(tmp_path / str(tf32)))
             assert torch.backends.cuda.matmul.allow_tf32 is tf32 and torch.backends.cudnn.allow_tf32 is tf32
     finally:

@@ -7,7 +7,7 @@ import torch
 import torch.nn.functional as F
 
 import scaleac_pixel as px
-from conftest import assert_console_lines, read_scalars
+from conftest import assert_console_lines, read_scalars, trained
 
 
 def tiny_args(**overrides):
@@ -220,8 +220,8 @@ def test_fractional_replay_ratio(replay_ratio, steps, expected):
 
 
 def test_fractional_replay_ratio_in_a_run():
-    out = px.train(tiny_args(total_timesteps=50, learning_starts=40, replay_ratio=0.5))
-    assert out["num_updates"] == 5
+    out = trained(px, tiny_args(total_timesteps=50, learning_starts=40, replay_ratio=0.5))
+    assert out["critic_updates"] == 5
 
 
 def test_adaptive_rr_switches_when_the_critic_fau_settles():
@@ -305,10 +305,10 @@ def test_broken_opengl_is_one_clear_error(tmp_path, script_path):
 # ------------------------------------------------------------------------------------------
 @pytest.mark.slow
 def test_smoke_renders_real_frames(rendering, tmp_path):
-    out = px.train(tiny_args(total_timesteps=70, learning_starts=40, replay_ratio=2.0, shrink_perturb_interval=50,
+    out = trained(px, tiny_args(total_timesteps=70, learning_starts=40, replay_ratio=2.0, shrink_perturb_interval=50,
                              eval_interval=70, eval_episodes=1, dormant_interval=60, dormant_batch_size=256,
                              capture_video=True))
-    assert out["num_updates"] == 60 and out["shrink_perturb_steps"] == [50]
+    assert out["critic_updates"] == 60 and out["shrink_perturb_steps"] == [50]
     rb = out["buffer"]
     frames = rb.frames[: rb.size]
     assert frames.float().std() > 5  # real rendered images, not blanks
@@ -337,14 +337,14 @@ def test_smoke_cli_prints_lines_without_a_terminal(rendering, tmp_path, script_p
 
 @pytest.mark.slow
 def test_smoke_drqv2_and_adaptive_rr_presets(rendering):
-    out = px.train(tiny_args(num_critics=2, replay_ratio=0.5, shrink_perturb=False, total_timesteps=60))
-    assert out["num_updates"] == 10 and out["shrink_perturb_steps"] == []
-    out = px.train(tiny_args(num_critics=2, shrink_perturb=False, adaptive_rr=True, adaptive_rr_check_episodes=1,
+    out = trained(px, tiny_args(num_critics=2, replay_ratio=0.5, shrink_perturb=False, total_timesteps=60))
+    assert out["critic_updates"] == 10 and out["shrink_perturb_steps"] == []
+    out = trained(px, tiny_args(num_critics=2, shrink_perturb=False, adaptive_rr=True, adaptive_rr_check_episodes=1,
                              adaptive_rr_fau_gap=1.0, total_timesteps=80, learning_starts=20))
     # 25-step episodes: updates at steps 22 and 24 (RR 0.5); the check at episode 1's end (step 25)
     # switches (gap 1.0 always passes) before that step's updates: RR 2 for steps 25-80
     assert out["adaptive_rr_switch"] == 25
-    assert out["num_updates"] == 2 + 56 * 2
+    assert out["critic_updates"] == 2 + 56 * 2
     assert "charts/adaptive_rr_switch_step" in read_scalars(out["run_dir"])
 
 
@@ -398,9 +398,9 @@ def test_pixel_policy_update_interval_follows_line_14(monkeypatch, tmp_path, ren
         return run
 
     monkeypatch.setattr(px, "make_update_step", counted)
-    out = px.train(tiny_args(total_timesteps=44, learning_starts=40, replay_ratio=5.0, policy_update_interval=2),
+    out = trained(px, tiny_args(total_timesteps=44, learning_starts=40, replay_ratio=5.0, policy_update_interval=2),
                    run_dir=str(tmp_path / "run"))
-    assert out["num_updates"] == 20 and out["actor_updates"] == 12
+    assert out["critic_updates"] == 20 and out["actor_updates"] == 12
     assert calls == [False, True, False, True, True] * 4
 
 
@@ -448,11 +448,11 @@ def test_adaptive_rr_switches_in_a_run_at_the_first_check_within_the_gap(monkeyp
     monkeypatch.setattr(px.UpdateSchedule, "on_episode_end", recorded)
     flags = dict(num_critics=2, shrink_perturb=False, adaptive_rr=True, adaptive_rr_check_episodes=1,
                  total_timesteps=125, learning_starts=20, max_episode_steps=25)
-    never = px.train(tiny_args(adaptive_rr_fau_gap=-1.0, **flags), run_dir=str(tmp_path / "never"))
+    never = trained(px, tiny_args(adaptive_rr_fau_gap=-1.0, **flags), run_dir=str(tmp_path / "never"))
     assert never["adaptive_rr_switch"] is None and [step for step, _ in checks] == [25, 50, 75, 100, 125]
     k = min(range(1, len(checks)), key=lambda i: checks[i][1])  # the smallest change after the first check
     assert all(checks[i][1] > checks[k][1] for i in range(k))
-    switched = px.train(tiny_args(adaptive_rr_fau_gap=checks[k][1], **flags), run_dir=str(tmp_path / "switch"))
+    switched = trained(px, tiny_args(adaptive_rr_fau_gap=checks[k][1], **flags), run_dir=str(tmp_path / "switch"))
     assert switched["adaptive_rr_switch"] == checks[k][0]
 
 

@@ -8,7 +8,7 @@ import torch.nn as nn
 
 import sac_rr
 import scaleac_state as sa
-from conftest import assert_console_lines, read_scalars
+from conftest import assert_console_lines, read_scalars, trained
 
 
 def tiny_args(**overrides):
@@ -104,9 +104,9 @@ def test_initial_parameters_are_the_ones_built_not_a_fresh_draw():
 
 
 def test_shrink_perturb_fires_at_multiples_of_the_interval():
-    out = sa.train(tiny_args(total_timesteps=250, learning_starts=230, shrink_perturb_interval=60, replay_ratio=1))
+    out = trained(sa, tiny_args(total_timesteps=250, learning_starts=230, shrink_perturb_interval=60, replay_ratio=1))
     assert out["shrink_perturb_steps"] == [60, 120, 180, 240]
-    out = sa.train(tiny_args(total_timesteps=50, learning_starts=49, shrink_perturb=False, shrink_perturb_interval=10))
+    out = trained(sa, tiny_args(total_timesteps=50, learning_starts=49, shrink_perturb=False, shrink_perturb_interval=10))
     assert out["shrink_perturb_steps"] == []
 
 
@@ -214,18 +214,18 @@ def test_update_counts_per_env_step(monkeypatch):
 
         monkeypatch.setattr(sa.ScaleAC, name, counted)
     # one learning step of the training loop at N_RR = 64, T_theta = 20 (MuJoCo's)
-    out = sa.train(tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=64, batch_size=8, hidden_dim=8))
+    out = trained(sa, tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=64, batch_size=8, hidden_dim=8))
     assert (out["critic_updates"], out["actor_updates"]) == (64, 4)
     assert calls.count("update_critic") == 64 and calls.count("update_actor") == 4
     # the actor follows critic updates 20, 40, 60 and 64
     actor_positions = [calls[:i].count("update_critic") for i, c in enumerate(calls) if c == "update_actor"]
     assert actor_positions == [20, 40, 60, 64]
-    out = sa.train(tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=3, policy_update_interval=1))
+    out = trained(sa, tiny_args(total_timesteps=201, learning_starts=200, replay_ratio=3, policy_update_interval=1))
     assert (out["critic_updates"], out["actor_updates"]) == (3, 3)
 
 
 def test_update_counts_in_a_run():
-    out = sa.train(tiny_args(total_timesteps=210, learning_starts=200, replay_ratio=6, policy_update_interval=4))
+    out = trained(sa, tiny_args(total_timesteps=210, learning_starts=200, replay_ratio=6, policy_update_interval=4))
     assert out["critic_updates"] == 60 and out["actor_updates"] == 20  # 4 and 6 each step
 
 
@@ -347,7 +347,7 @@ def test_smoke_cli_hopper(tmp_path, script_path):
 def test_smoke_dmc_and_hyperparameters_logged(tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    out = sa.train(tiny_args(env_id="cartpole-swingup", total_timesteps=260, learning_starts=240, replay_ratio=3,
+    out = trained(sa, tiny_args(env_id="cartpole-swingup", total_timesteps=260, learning_starts=240, replay_ratio=3,
                              shrink_perturb_interval=250, eval_interval=260, eval_episodes=1, dormant_interval=250,
                              max_episode_steps=100, log_interval=10))
     assert out["resolved"]["policy_update_interval"] == 1
@@ -364,7 +364,7 @@ def test_smoke_dmc_and_hyperparameters_logged(tmp_path):
 
 @pytest.mark.slow
 def test_smoke_redq_preset():
-    out = sa.train(tiny_args(total_timesteps=215, learning_starts=200, replay_ratio=20, shrink_perturb=False,
+    out = trained(sa, tiny_args(total_timesteps=215, learning_starts=200, replay_ratio=20, shrink_perturb=False,
                              amplitude_scaling=False, shrink_perturb_interval=5, eval_interval=215, eval_episodes=1,
                              dormant_interval=210))
     assert out["critic_updates"] == 300 and out["actor_updates"] == 15  # REDQ's policy delay of 20
@@ -383,6 +383,6 @@ def test_scaleac_learns_inverted_pendulum():
     args = sa.Args(env_id="InvertedPendulum-v5", seed=1, total_timesteps=5000, learning_starts=1000, replay_ratio=8,
                    num_critics=5, hidden_dim=64, policy_update_interval=1, eval_interval=5000, eval_episodes=5,
                    dormant_interval=0, progress_bar=False)
-    out = sa.train(args)
+    out = trained(sa, args)
     assert out["shrink_perturb_steps"] == [2000, 4000]  # the last one followed by 1000 learning steps
     assert out["last_eval"] >= 500.0

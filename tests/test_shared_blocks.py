@@ -15,18 +15,15 @@ ALL = STATE + ("scaleac_pixel.py",)
 SHARED = {
     # the algorithm part: networks, replay, the dormant metric, evaluation
     **{name: STATE for name in ["init_layer_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
-                                "evaluate", "dormant_scores"]},
-    **{name: ALL for name in ["uniform_indices", "dormant_ratios"]},
+                                "evaluate", "dormant_scores", "is_dmc", "resolve_target_entropy"]},
+    **{name: ALL for name in ["uniform_indices", "dormant_ratios", "zero_optimizer_state_"]},
     # the appendix
-    **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id",
-                                "buffer_state", "load_buffer_state", "keep_freed_cpu_memory", "resolve_target_entropy",
-                                "CudaGraphed"]},
-    **{name: ALL for name in ["start_run", "seed_everything", "stop_signals", "RunLog", "rng_states",
-                              "CheckpointError", "NonFiniteError", "restore_run",
-                              "Checkpoints", "save_checkpoint", "load_checkpoint", "check_resume_flags",
-                              "non_finite_parameters", "check_finite", "canonical_env_id", "parse_args",
-                              "check_flag_rules", "FlagError", "require", "write_config", "git_commit",
-                              "load_optimizer_state"]},
+    **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id", "Run",
+                                "keep_freed_cpu_memory", "CudaGraphed", "make_update_step", "write_model_file"]},
+    **{name: ALL for name in ["new_run_dir", "check_run_dir", "seed_everything", "CheckpointError", "NonFiniteError",
+                              "save_checkpoint", "load_checkpoint", "check_resume_flags", "with_run_optimizer_flags",
+                              "non_finite", "parse_args", "check_flag_rules", "FlagError", "require", "write_config",
+                              "git_commit"]},
 }
 
 

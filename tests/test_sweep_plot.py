@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import ROOT
+from conftest import ROOT, trained
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 import plot  # noqa: E402
@@ -123,7 +123,7 @@ def test_a_preempted_job_checkpoints_and_its_requeue_resumes(tmp_path):
     sweep.RunJob(point, str(tmp_path / "unstopped"), 1)()
     other_dir = tmp_path / "unstopped" / "runs" / point.name
     unstopped = torch.load(other_dir / "checkpoint.pt", weights_only=True)
-    assert final["run"]["num_updates"] == unstopped["run"]["num_updates"] == 2600
+    assert final["run"]["critic_updates"] == unstopped["run"]["critic_updates"] == 2600
     mine, theirs = plot.read_scalars(str(run_dir)), plot.read_scalars(str(other_dir))
     assert mine.keys() == theirs.keys()
     for tag in ["losses/qf_loss", "charts/gradient_updates"]:
@@ -362,7 +362,7 @@ def test_untrained_returns_reproduce_a_runs_evaluations_before_learning(tmp_path
     args = module.Args(env_id="cheetah-run", seed=seed, network_style=style, total_timesteps=90, learning_starts=70,
                        batch_size=16, eval_interval=30, eval_episodes=2, dormant_interval=0,
                        max_episode_steps=episode_steps, progress_bar=False, log_interval=10)
-    logged = plot.read_scalars(module.train(args)["run_dir"])["eval/episodic_return"]
+    logged = plot.read_scalars(trained(module, args)["run_dir"])["eval/episodic_return"]
     assert list(logged[0]) == [30, 60, 90]
     for step, value in zip(logged[0][:2], logged[1][:2]):  # 30 and 60: before learning starts at 70
         rebuilt = untrained_returns.untrained_returns("cheetah-run", seed, style, int(step), 2, episode_steps)

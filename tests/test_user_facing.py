@@ -144,7 +144,7 @@ def test_a_failed_start_leaves_no_run_directory(script, tmp_path, monkeypatch):
 
     monkeypatch.setattr(module, "make_env", broken_env)
     with pytest.raises(RuntimeError, match="would not start"):
-        module.train(make_args())
+        trained(module, make_args())
     assert not os.path.exists(tmp_path / "runs")
 
 
@@ -166,7 +166,7 @@ def test_capture_video_records_the_first_episode_of_each_evaluation_and_uploads_
     fake.log = lambda values, commit=True: calls.append(("log", values, commit))
     monkeypatch.setitem(sys.modules, "wandb", fake)
     episode_steps = 20
-    out = sac_rr.train(sac_args(total_timesteps=300, learning_starts=250, eval_interval=150, eval_episodes=2,
+    out = trained(sac_rr, sac_args(total_timesteps=300, learning_starts=250, eval_interval=150, eval_episodes=2,
                                 max_episode_steps=episode_steps, capture_video=True, track=True))
     run_name = os.path.basename(out["run_dir"])
     videos = sorted((tmp_path / "videos" / run_name).iterdir())
@@ -183,7 +183,7 @@ def test_a_resumed_capture_video_run_still_renders(tmp_path, monkeypatch, script
     checkpoint: resuming a --capture-video run from the command line records its next video
     (a backend chosen from the command line alone, before the merge, would be MUJOCO_GL=disable)."""
     monkeypatch.chdir(tmp_path)
-    out = sac_rr.train(sac_args(total_timesteps=240, learning_starts=200, eval_interval=240, eval_episodes=1,
+    out = trained(sac_rr, sac_args(total_timesteps=240, learning_starts=200, eval_interval=240, eval_episodes=1,
                                 max_episode_steps=20, capture_video=True))
     env = {key: value for key, value in os.environ.items() if key != "MUJOCO_GL"}
     result = subprocess.run([sys.executable, script_path("sac_rr.py"), "--resume", out["run_dir"],

@@ -799,7 +799,7 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, C
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 CHECKPOINT_NAME = "checkpoint.pt"
-CHECKPOINT_FORMAT = 2  # 2: the state_dict() layout of issue 37; the checkpoints before it have no number
+CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoints before it have no number
 
 
 class Run:
@@ -1159,7 +1159,12 @@ def make_update_step(agent, rb: ReplayBuffer, args: Args):
 
         update_step = torch.compile(update_step) if args.compile else update_step
         steps[with_actor] = CudaGraphed(update_step) if args.cudagraphs else update_step
-    return lambda with_actor: steps[with_actor]()
+
+    def update(with_actor: bool) -> dict:
+        return steps[with_actor]()
+
+    update.steps = steps  # each form's own function (the tests reach a CUDA graph's eager fn there)
+    return update
 
 
 class CudaGraphed:

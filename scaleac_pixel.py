@@ -1047,7 +1047,7 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, C
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 VIDEO_FPS = 30  # playback rate of the evaluation videos
 CHECKPOINT_NAME = "checkpoint.pt"
-CHECKPOINT_FORMAT = 2  # 2: the state_dict() layout of issue 37; the checkpoints before it have no number
+CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoints before it have no number
 
 
 class Run:
@@ -1423,6 +1423,7 @@ def make_update_step(agent, rb: FrameReplayBuffer, args: Args):
         with updates_on_the_heap(rb.device):
             return steps[with_actor]()
 
+    update.steps = steps  # each form's own function (the tests reach a CUDA graph's eager fn there)
     return update
 
 
@@ -1477,7 +1478,7 @@ def updates_on_the_heap(device):
     """CPU speed: the encoder's activations at batch 256 (40-65 MB) exceed glibc's largest mmap
     threshold, so each update would map and fault them in afresh; while the updates run mmap is
     off and they stay on the heap (replay storage and checkpoint copies are mapped as before)."""
-    libc = GLIBC if device.type == "cpu" else None
+    libc = GLIBC if torch.device(device).type == "cpu" else None
     if libc is not None:
         libc.mallopt(M_MMAP_MAX, 0)
     try:

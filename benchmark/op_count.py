@@ -10,6 +10,8 @@ and scaleac_pixel's update at DMC sizes (84x84, 3 frames, 6 actions). Run by han
 import collections
 import os
 import sys
+import types
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -54,35 +56,44 @@ def state_steps(module, agent, obs_dim, act_dim, args):
     for _ in range(1_000):
         rb.add(rng.standard_normal(obs_dim), rng.uniform(-1, 1, act_dim), rng.standard_normal(),
                rng.standard_normal(obs_dim), False)
-    return [module.make_update_step(agent, rb, args, with_actor) for with_actor in (False, True)]
+    update = module.make_update_step(agent, rb, args)
+    return [lambda with_actor=with_actor: update(with_actor) for with_actor in (False, True)]
+
+
+def non_finite_check(module, agent, stats):
+    """The check `Run.after_updates` makes once per env step, on a Run of nothing else (at a step that logs nothing)."""
+    run = types.SimpleNamespace(progress=types.SimpleNamespace(global_step=1, critic_updates=1), sps_origin=(0.0, 0),
+                                path=os.devnull, state={"agent": agent}, args=types.SimpleNamespace(log_interval=2))
+    return lambda: module.Run.after_updates(run, stats)
 
 
 def rows() -> dict:
     torch.manual_seed(0)
     obs_dim, act_dim = HUMANOID
     out = {}
-    args = sac_rr.Args(env_id="Humanoid-v5")
-    resolved = sac_rr.suite_defaults(args)
-    sac = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU, -float(act_dim),
-                     resolved["network_style"], resolved["actor_q"])
+    args = replace(sac_rr.suite_defaults(sac_rr.Args(env_id="Humanoid-v5")), target_entropy=-float(act_dim))
+    sac = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU)
     critic, both = state_steps(sac_rr, sac, obs_dim, act_dim, args)
     out["sac_rr Humanoid, critic update"], out["sac_rr Humanoid, critic + actor update"] = count(critic), count(both)
-    args = scaleac_state.Args(env_id="Humanoid-v5")
-    agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU, -float(act_dim))
+    args = replace(scaleac_state.suite_defaults(scaleac_state.Args(env_id="Humanoid-v5")),
+                   target_entropy=-float(act_dim))
+    agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU)
     critic, both = state_steps(scaleac_state, agent, obs_dim, act_dim, args)
     out["scaleac_state Humanoid N=10, critic update"] = count(critic)
     out["scaleac_state Humanoid N=10, critic + actor update"] = count(both)
     stats = both()
     out["scaleac_state Humanoid N=10, non-finite check (per env step)"] = count(
-        lambda: scaleac_state.check_finite(stats, agent, 1, 1, os.devnull))
-    args = scaleac_pixel.Args(batch_size=32)  # the op count does not depend on the batch size
-    agent = scaleac_pixel.VisualScaleAC((9, 84, 84), 6, args, CPU, scaleac_pixel.task_defaults(args))
+        non_finite_check(scaleac_state, agent, stats))
+    # the op count does not depend on the batch size
+    args = scaleac_pixel.task_defaults(scaleac_pixel.Args(batch_size=32))
+    agent = scaleac_pixel.VisualScaleAC((9, 84, 84), 6, args, CPU)
     rb = scaleac_pixel.FrameReplayBuffer(500, (3, 84, 84), 6, 3, 3, 0.99, CPU)
     rng = np.random.default_rng(0)
     rb.add_first(rng.integers(0, 256, (3, 84, 84), dtype=np.uint8))
     for _ in range(300):
         rb.add(rng.uniform(-1, 1, 6), rng.standard_normal(), False, False, rng.integers(0, 256, (3, 84, 84), np.uint8))
-    out["scaleac_pixel N=10, critic + actor update"] = count(scaleac_pixel.make_update_step(agent, rb, args, True))
+    update = scaleac_pixel.make_update_step(agent, rb, args)
+    out["scaleac_pixel N=10, critic + actor update"] = count(lambda: update(True))
     return out
 
 

@@ -207,9 +207,10 @@ def grid_runs(path: str, runs: list):
     with open(path) as f:
         grid = json.load(f)
     points = sweep.expand_grid(grid)
-    names = {p.name for p in points}
+    labels = {p.name: p.label for p in points}  # a run shared with another grid is labelled as this grid's variant
     tasks, methods = list(dict.fromkeys(p.env_id for p in points)), list(dict.fromkeys(p.method for p in points))
-    mine = sorted((r for r in runs if os.path.basename(r["dir"]) in names),
+    mine = sorted(({**r, "variant": labels[os.path.basename(r["dir"])]} for r in runs
+                   if os.path.basename(r["dir"]) in labels),
                   key=lambda r: (tasks.index(r["env_id"]), methods.index(r["method"])))  # panels, legends as the grid
     seen = [os.path.basename(r["dir"]) for r in mine]
     twice = sorted({name for name in seen if seen.count(name) > 1})
@@ -373,13 +374,14 @@ def fmt(mean, low, high, n) -> str:
     return f"{mean:.4g} [{low:.4g}, {high:.4g}] (n={n})" if n else f"{mean:.4g} [{low:.4g}, {high:.4g}]"
 
 
-def curves_table(plotted: dict, metric: str, table_steps: list, band: str = "range") -> str:
+def curves_table(plotted: dict, metric: str, table_steps: list, band: str = "range", x_label: str = "env steps") -> str:
     envs = list(dict.fromkeys(e for m, e, _ in plotted if m == metric))
     labels = list(dict.fromkeys(lbl for m, _, lbl in plotted if m == metric))
     iqm = any(e[4] is None for e in plotted.values())  # --aggregate iqm: rliable's interval, not seeds
     band = "95% stratified bootstrap CI of the IQM" if iqm else BAND_NAMES[band]
-    lines = [f"**{metric}**: mean over seeds [{band}] at each step", "",
-             "| task | step | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+    column = "step" if x_label == "env steps" else x_label  # Figure 7's x axis is frames
+    lines = [f"**{metric}**: mean over seeds [{band}] at each {column}", "",
+             f"| task | {column} | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
     for env in envs:
         for step in table_steps:
             cells = []
@@ -465,7 +467,7 @@ def main(argv=None) -> int:
         save(fig, args.out, meta, command)
         for metric in args.metric:
             steps = args.table_steps or sorted({int(s[-1]) for (m, _, _), (s, *_) in plotted.items() if m == metric})
-            print(curves_table(plotted, metric, steps, args.band))
+            print(curves_table(plotted, metric, steps, args.band, spec.get("x", "env steps")))
             print()
     else:
         fig, table = plot_final(runs, args.metric[0], args.kind, args.last)

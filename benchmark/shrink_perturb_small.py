@@ -8,10 +8,10 @@ after, and while training goes on (docs/learn.md quotes the output).
 1. `scaleac_state.train` without S&P (`--no-shrink-perturb`, RAS on) on InvertedPendulum-v5 at
    replay ratio 32 for --steps env steps: the critics' dormant ratio grows.
 2. From that agent, for each alpha: a copy, one S&P event on its critics and targets
-   (`ScaleAC.shrink_perturb("critic")`, Eq. 7), then --after-updates further gradient updates
-   (`ScaleAC.update`) on the same replay, no new env steps, with the same random numbers for every
-   alpha; alpha = 1 is no event. The dormant ratio (Eq. 5, tau = 0.01) is measured on one fixed
-   replay sample throughout.
+   (`ScaleAC.shrink_perturb()` with `--shrink-perturb-networks critic`, Eq. 7), then --after-updates
+   further gradient updates (`ScaleAC.update`) on the same replay, no new env steps, with the same
+   random numbers for every alpha; alpha = 1 is no event. The dormant ratio (Eq. 5, tau = 0.01) is
+   measured on one fixed replay sample throughout.
 """
 import argparse
 import contextlib
@@ -21,6 +21,7 @@ import json
 import os
 import sys
 import tempfile
+from dataclasses import replace
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -29,6 +30,24 @@ import torch  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
 import scaleac_state as sa  # noqa: E402
+
+
+def trained(args, run_dir: str) -> dict:
+    """`sa.train(args, run_dir)`, then what its run holds at the end (train returns only the stop
+    signal): the agent, the buffer and the measurements' generator, and the resolved Args."""
+    runs = []
+
+    class Recorded(sa.Run):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            runs.append(self)
+
+    original, sa.Run = sa.Run, Recorded
+    try:
+        sa.train(args, run_dir=run_dir)
+    finally:
+        sa.Run = original
+    return {**runs[-1].state, "args": runs[-1].args}
 
 
 def main() -> None:
@@ -46,10 +65,10 @@ def main() -> None:
                   replay_ratio=args.replay_ratio, num_critics=2, shrink_perturb=False, eval_interval=0,
                   dormant_interval=500, progress_bar=False, checkpoint_interval=0, seed=args.seed)
     with tempfile.TemporaryDirectory() as work, contextlib.redirect_stdout(io.StringIO()):
-        out = sa.train(run, run_dir=os.path.join(work, "run"))
+        out = trained(run, os.path.join(work, "run"))
         logged = EventAccumulator(os.path.join(work, "run"), size_guidance={"scalars": 0})
         logged.Reload()
-    tau, actor_interval = run.dormant_tau, sa.suite_defaults(run)["policy_update_interval"]  # 0.01; MuJoCo's 20
+    tau, actor_interval = run.dormant_tau, out["args"].policy_update_interval  # 0.01; MuJoCo's 20
     sample = out["buffer"].sample(run.dormant_batch_size, torch.Generator().manual_seed(0))  # one for every reading
     print(json.dumps({"phase 1": f"{args.steps} env steps at replay ratio {args.replay_ratio}, no S&P",
                       "dormant/critic logged every 500 steps": {e.step: round(e.value, 4)
@@ -59,10 +78,10 @@ def main() -> None:
     curves = {}
     for alpha in args.alphas:
         agent = copy.deepcopy(out["agent"])
-        agent.args = sa.Args(**{**vars(agent.args), "shrink_perturb_alpha": alpha})
+        agent.args = replace(agent.args, shrink_perturb_alpha=alpha, shrink_perturb_networks="critic")
         before = agent.dormant(sample, tau)["dormant/critic"]
         if alpha < 1.0:
-            agent.shrink_perturb("critic")  # Line 19, Eq. (7)
+            agent.shrink_perturb()  # Line 19, Eq. (7)
         readings = [(0, agent.dormant(sample, tau)["dormant/critic"])]
         torch.manual_seed(args.seed)  # the same minibatches and noise after every event
         for n in range(1, args.after_updates + 1):

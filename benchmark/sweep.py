@@ -10,6 +10,13 @@ local executor, a bounded number of runs at a time).
 
     # what a grid costs: its critic updates and hours at measured update rates, nothing run
     python benchmark/sweep.py --grid benchmark/sweeps/paper_fig2.json --cost
+    # afterwards, the figure from the runs
+    python benchmark/plot.py /scratch/me/sweep --grid my_grid.json --out figures/my_grid
+
+What `--out` holds: `runs/<run name>/` for each run (the script's event file, config.json and
+checkpoint.pt; scalars.csv and run.json from the sweep) and `submitit/<job id>/` for each job's
+logs (stdout, stderr). Slurm's own options beyond the flags below: submitit writes the sbatch
+script, and sbatch also reads its input environment variables (SBATCH_ACCOUNT, SBATCH_QOS, ...).
 
 A grid file names methods, env_ids, replay_ratios, seeds, flags (every run's), env_flags (a task's
 own, e.g. its length) and variants (an extra axis of labelled flags), or `parts`: sub-grids that
@@ -18,6 +25,9 @@ take what they do not give from the file, so that each method runs at its own ra
 replay ratio, seed, variant). Its run directory is
 `{out}/runs/{method}__{env}__rr{ratio}__s{seed}[__{variant}]` (the scripts' `--run-name`), so a
 sweep started again skips the points that finished and resumes the others from their checkpoints.
+A variant whose flags are the script's defaults (Appendix F's alpha0.8) is the run without it,
+shared with the grids that have that run. A run directory whose config.json records other flags
+than its point asks (a shrunk trial under the same `--out`) is refused, naming the flags.
 A finished run gets two small files beside its event file and the script's own `config.json`
 (every flag, the suite defaults it resolved, torch, the commit, what each resume changed):
 `scalars.csv` (every logged scalar: tag, step, value) and `run.json` (the command, the commit, the
@@ -25,9 +35,11 @@ machine, the wall time of all its processes, added each minute while one runs, s
 killed keeps what its runs took). The three are all `benchmark/plot.py` needs and all a results
 folder keeps (.gitignore leaves out checkpoints and event files).
 
-On Slurm, pre-emption and time limits are handled by submitit's checkpointing: the job forwards
-SIGTERM to the script (which writes a checkpoint at the end of the current env step) and is
-requeued, and the requeued job resumes the run.
+On Slurm, pre-emption and time limits are handled by submitit's checkpointing: Slurm's warning
+signal (SIGUSR2, 300 s before the limit, sent to every process of the job step) reaches the script
+itself as well as the job, which sends it SIGTERM; on either the script writes a checkpoint at the
+end of its current env step and exits with 128 + the signal. The job is requeued, and the requeued
+job resumes the run from that step.
 """
 import argparse
 import json
@@ -60,8 +72,11 @@ METHODS = {
 CHECKPOINT_NAME = "checkpoint.pt"
 SCALARS_NAME, RUN_INFO_NAME = "scalars.csv", "run.json"
 RUN_INFO_INTERVAL_S = 60.0  # how often a running job adds its wall time to run.json
+# the exits of a script stopped by pre-emption, Slurm's time-limit warning or Ctrl-C: it checkpointed
+STOPPED_EXITS = {128 + signal.SIGTERM, 128 + signal.SIGUSR2, 128 + signal.SIGINT}
 CHECKPOINT_WAIT_S = 300  # from SIGTERM to SIGKILL: a pixel checkpoint (replay included) is tens of GB
 MAX_REQUEUES = 1000
+FAILED_LOG_LINES = 15  # of a failed local run's log, printed with its name
 
 
 @dataclass
@@ -74,11 +89,19 @@ class Point:
     variant: str = ""
     variant_flags: list = field(default_factory=list)
     flags: list = field(default_factory=list)  # the grid's, the task's and the part's flags
+    # the label of a variant whose flags are the script's defaults (Appendix F's alpha0.8): the point
+    # is the run without the variant, shared with every grid that has it, and labelled so in plots
+    default_variant: str = ""
 
     @property
     def name(self) -> str:
         name = f"{self.method}__{self.env_id}__rr{self.replay_ratio:g}__s{self.seed}"
         return f"{name}__{self.variant}" if self.variant else name
+
+    @property
+    def label(self) -> str:
+        """The variant this point stands for in its grid (its plots' legend)."""
+        return self.variant or self.default_variant
 
     @property
     def script(self) -> str:
@@ -133,10 +156,57 @@ def expand_grid(grid: dict) -> list:
         raise ValueError(f"--replay-ratios: {fractional} is not a whole number, which only scaleac_pixel.py takes")
     variants = grid.get("variants") or {"": []}
     env_flags = grid.get("env_flags") or {}  # per task, e.g. its length: {"Hopper-v5": "--total-timesteps 125000"}
-    return [Point(method, env_id, float(ratio), int(seed), label, split(v),
-                  split(grid.get("flags")) + split(env_flags.get(env_id)) + split(grid.get("extra_flags")))
-            for method in grid["methods"] for env_id in grid["env_ids"] for ratio in grid["replay_ratios"]
-            for label, v in variants.items() for seed in grid["seeds"]]
+    points = [Point(method, env_id, float(ratio), int(seed), label, split(v),
+                    split(grid.get("flags")) + split(env_flags.get(env_id)) + split(grid.get("extra_flags")))
+              for method in grid["methods"] for env_id in grid["env_ids"] for ratio in grid["replay_ratios"]
+              for label, v in variants.items() for seed in grid["seeds"]]
+    return [without_default_variant(point) for point in points]
+
+
+def without_default_variant(point: Point) -> Point:
+    """A variant whose flags change nothing the script reads is the run without it: one run directory
+    (and one run of the cost) for every grid that has that configuration."""
+    if not point.variant_flags:
+        return point
+    plain = replace(point, variant="", variant_flags=[])
+    if {**configuration(point), "run_name": None} != {**configuration(plain), "run_name": None}:
+        return point
+    return replace(plain, default_variant=point.variant)
+
+
+CONFIGURATIONS = {}  # configuration()'s answers by script and flags: every seed of a point parses the same
+RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume")  # how a run is run, not what it computes
+
+
+def configuration(point: Point) -> dict:
+    """Every flag of the point as its script parses them (its Args, less how the run is run), as JSON
+    values: what config.json's `flags` record."""
+    key = (point.script, tuple(replace(point, seed=0, default_variant="").argv(0)))
+    if key not in CONFIGURATIONS:
+        module = load_script(point.script)
+        try:
+            args = module.parse_args(list(key[1]))
+        except SystemExit:  # tyro printed its message about the flag above
+            raise ValueError(f"{point.name}: {point.script} refused these flags (its message is above)") from None
+        CONFIGURATIONS[key] = {k: v for k, v in json.loads(json.dumps(vars(args))).items() if k not in RUN_ONLY_FLAGS}
+    return {**CONFIGURATIONS[key], "seed": point.seed, "run_name": point.name}
+
+
+def recorded_mismatch(run_dir: str, point: Point) -> Optional[str]:
+    """What differs between the configuration a run directory's config.json records and the point's
+    (None when they agree, or when it holds no config.json yet)."""
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        recorded = json.load(f)["flags"]
+    wanted = configuration(point)
+    changed = [f"--{k.replace('_', '-')} {recorded.get(k)!r} (the grid: {v!r})" for k, v in wanted.items()
+               if k in recorded and recorded[k] != v]  # a flag added to the scripts later is no mismatch
+    if not changed:
+        return None
+    return (f"{run_dir} was made with other flags than its grid point asks: {'; '.join(changed)}; "
+            "give the grid another --out, or remove that run directory")
 
 
 def split(flags) -> list:
@@ -171,6 +241,7 @@ def command(point: Point, out: str, threads: int) -> list:
 # What a grid costs: its critic updates, and hours at measured update rates
 # ---------------------------------------------------------------------------------------------
 RATES = os.path.join(ROOT, "benchmark", "sweeps", "rates_cpu_3d1b7c4.json")
+MEASURED_BATCH_SIZE = 256  # a rates row without its batch size was measured at 256 (update_speed.py)
 OBS_DIM = {"Hopper-v5": 11, "Walker2d-v5": 17, "Ant-v5": 105, "Humanoid-v5": 348, "dog": 223, "humanoid": 67,
            "walker": 24}  # the paper's Tables 1-2 (a DMC task by its domain): the rate between measured sizes
 
@@ -213,9 +284,9 @@ def resolve(point: Point) -> dict:
     if point.script == "scaleac_pixel.py":
         ratio = args.adaptive_rr_high if args.adaptive_rr else args.replay_ratio
         return {"learning_steps": args.total_timesteps - args.learning_starts, "replay_ratio": ratio,
-                "policy_update_interval": 1}
-    return {"learning_steps": args.total_timesteps - resolved["learning_starts"], "replay_ratio": args.replay_ratio,
-            "policy_update_interval": resolved.get("policy_update_interval", args.policy_update_interval)}
+                "policy_update_interval": 1, "batch_size": resolved.batch_size}
+    return {"learning_steps": args.total_timesteps - resolved.learning_starts, "replay_ratio": args.replay_ratio,
+            "policy_update_interval": resolved.policy_update_interval, "batch_size": resolved.batch_size}
 
 
 def update_rate(rates: dict, point: Point, run: dict) -> tuple:
@@ -244,15 +315,32 @@ def grid_cost(points: list, rates_path: str = RATES) -> dict:
     """Runs, critic updates and hours of updates (at the rates file's measured rates) of a grid."""
     with open(rates_path) as f:
         rates = {**json.load(f), "path": os.path.relpath(rates_path, ROOT)}
-    updates, hours, used = [], [], set()
+    updates, hours, used, approximations = [], [], set(), set()
     for point in points:
         run = resolved_run(point)
         rate, rows = update_rate(rates, point, run)
         updates.append(max(run["learning_steps"], 0) * run["replay_ratio"])
         hours.append(updates[-1] / rate / 3600)
         used.add(rows)
+        approximations |= approximated(rates, point, run)
     return {"runs": len(points), "updates": sum(updates), "hours": sum(hours), "longest_hours": max(hours),
-            "device": rates["device"], "rates": rates["path"], "rows": sorted(used)}
+            "device": rates["device"], "rates": rates["path"], "rows": sorted(used),
+            "approximations": sorted(approximations)}
+
+
+def approximated(rates: dict, point: Point, run: dict) -> set:
+    """Where a point's rate comes from rows measured at another setting than the point's own."""
+    rows = [r for r in rates["rows"] if r["script"] == point.script]
+    notes = set()
+    intervals = sorted({r.get("policy_update_interval") for r in rows}, key=str)
+    if run["policy_update_interval"] not in intervals:
+        notes.add(f"{point.method}: the actor every {run['policy_update_interval']} updates, priced at the rate of "
+                  f"the actor every {' or '.join(map(str, intervals))} (no row at its interval)")
+    batches = {r.get("batch_size", MEASURED_BATCH_SIZE) for r in rows}
+    if run["batch_size"] not in batches:
+        notes.add(f"{point.method} on {point.env_id}: batch {run['batch_size']}, priced at the rate of batch "
+                  f"{' or '.join(map(str, sorted(batches)))} (no row at its batch size)")
+    return notes
 
 
 def cost_cells(cost: dict) -> tuple:
@@ -358,10 +446,10 @@ class RunJob(Checkpointable):
             now = time.time()
             write_run_info(run_dir, self.point, cmd, now - last, returncode == 0, commit)
             last = now
-        if returncode in (128 + signal.SIGTERM, 128 + signal.SIGINT):  # pre-empted or cancelled: it checkpointed
+        if returncode in STOPPED_EXITS:  # pre-empted, timed out or cancelled: it checkpointed its step
             return f"{self.point.name}: stopped by signal {returncode - 128}; a requeue or the next sweep resumes it"
         if returncode != 0:
-            raise RuntimeError(f"{self.point.name}: {' '.join(cmd[1:3])} exited with {returncode}")
+            raise RuntimeError(f"{self.point.name}: {os.path.basename(cmd[1])} exited with {returncode}")
         export_scalars(run_dir)
         write_run_info(run_dir, self.point, cmd, 0.0, True, commit)  # scalars.csv now exists
         return f"{self.point.name}: done"
@@ -395,8 +483,9 @@ def make_executor(args):
                   slurm_signal_delay_s=CHECKPOINT_WAIT_S, name="scaleac-sweep")
     if args.parallel:
         params["slurm_array_parallelism"] = args.parallel
-    if args.partition:
-        params["slurm_partition"] = args.partition
+    for flag in ("partition", "account", "qos", "constraint"):  # sbatch's own options, when given
+        if getattr(args, flag):
+            params[f"slurm_{flag}"] = getattr(args, flag)
     executor.update_parameters(**params)
     return executor
 
@@ -415,15 +504,27 @@ def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
                 running.remove((job, handle))
                 try:
                     print(handle.result(), flush=True)
-                except Exception as error:  # the job's own error, with its log folder
+                except Exception as error:  # the job's own error, the end of its log, and where the log is
                     failed.append(job.point.name)
-                    print(f"FAILED {job.point.name}: {str(error).strip().splitlines()[-1]} "
-                          f"(log: {handle.paths.stderr})", flush=True)
+                    message = str(error).strip().splitlines()[-1].removeprefix(f"{job.point.name}: ")
+                    print(f"FAILED {job.point.name}: {message} "
+                          f"(log: {handle.paths.stderr}); its last lines:", flush=True)
+                    print(log_tail(handle.paths.stderr), flush=True)
     return failed
 
 
+def log_tail(path, lines: int = FAILED_LOG_LINES) -> str:
+    """The last lines of a job's log (the script's traceback or error message), indented."""
+    try:
+        with open(path, errors="replace") as f:
+            tail = f.read().splitlines()[-lines:]
+    except OSError as error:
+        return f"    (no log: {error})"
+    return "\n".join("    " + line for line in tail)
+
+
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n", 1)[0], epilog=__doc__.split("\n\n", 1)[1],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--grid", help="a JSON file {methods, env_ids, replay_ratios, seeds, flags, env_flags, "
                                        "variants} or with parts; the flags below override its entries (with parts, "
@@ -446,6 +547,9 @@ def parse_args(argv=None):
     parser.add_argument("--threads", type=int, default=None,
                         help="--num-threads of each run (default: 1 locally, --cpus on Slurm; 0 = torch's default)")
     parser.add_argument("--partition", help="Slurm partition")
+    parser.add_argument("--account", help="Slurm account (sbatch --account)")
+    parser.add_argument("--qos", help="Slurm quality of service (sbatch --qos)")
+    parser.add_argument("--constraint", help="Slurm node features (sbatch --constraint), e.g. a GPU model")
     parser.add_argument("--time-min", type=int, default=24 * 60, help="time limit of one job, minutes")
     parser.add_argument("--cpus", type=int, default=1, help="CPUs per job (Slurm)")
     parser.add_argument("--gpus", type=int, default=0, help="GPUs per job")
@@ -493,7 +597,16 @@ def main(argv=None) -> int:
         sys.exit(f"error: {error}")
     names = [p.name for p in points]
     if len(set(names)) != len(names):
-        sys.exit("error: two grid points share a run name: give the variants distinct labels")
+        twice = sorted({p.label for p in points if names.count(p.name) > 1})
+        sys.exit(f"error: two grid points share a run name (variants {', '.join(twice)}): give the variants "
+                 "distinct labels and flags")
+    try:  # a run directory made with other flags is not this grid's run (e.g. a shrunk trial under one --out)
+        mismatches = [m for m in (recorded_mismatch(run_dir_of(args.out, p), p) for p in points) if m]
+    except ValueError as error:
+        sys.exit(f"error: {error}")
+    if mismatches:
+        more = f" (and {len(mismatches) - 1} more)" if len(mismatches) > 1 else ""
+        sys.exit(f"error: {mismatches[0]}{more}")
     if args.cost:
         try:
             parts = {}
@@ -502,7 +615,10 @@ def main(argv=None) -> int:
             for label, members in parts.items():
                 cost = grid_cost(members, args.rates)
                 print(f"{label}: {cost_sentence(cost)}; rates of: {'; '.join(cost['rows'])}")
-            print(f"the grid: {cost_sentence(grid_cost(points, args.rates))}")
+            total = grid_cost(points, args.rates)
+            print(f"the grid: {cost_sentence(total)}")
+            for note in total["approximations"]:
+                print(f"an approximation: {note}")
         except ValueError as error:
             sys.exit(f"error: {error}")
         return 0

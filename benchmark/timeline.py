@@ -32,13 +32,14 @@ def sr_sac_reset_steps(env_id: str, total: int) -> list:
 
 
 def reset_steps(args, last_step: int) -> list:
-    """sac_rr.train's bookkeeping: replay_ratio updates at each step after learning_starts, then reset_is_due."""
-    resolved = sac_rr.suite_defaults(args)
+    """sac_rr.train's bookkeeping: replay_ratio updates at each step after learning_starts, then reset_is_due
+    (on the Args with the suite defaults resolved, as train's)."""
+    args = sac_rr.suite_defaults(args)
     since, resets = 0, []
     for step in range(1, last_step + 1):
-        if step > resolved["learning_starts"]:
+        if step > args.learning_starts:
             since += args.replay_ratio
-        if sac_rr.reset_is_due(args, resolved, since, step, first=not resets):
+        if sac_rr.reset_is_due(args, since, step, first=not resets):
             resets.append(step)
             since = 0
     return resets
@@ -55,7 +56,7 @@ def main() -> None:
 
     fig, axes = plt.subplots(len(SUITES), 1, figsize=(10, 3.2), constrained_layout=True)
     for ax, (title, (env_id, total)) in zip(axes, SUITES.items()):
-        learning_starts = scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id))["learning_starts"]
+        learning_starts = scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id)).learning_starts
         events = shrink_perturb_steps(env_id, total)
         resets = sr_sac_reset_steps(env_id, total)
         trained = [t for t in events if t > learning_starts]

@@ -40,6 +40,7 @@ import tempfile
 import sys
 import time
 import traceback
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -269,12 +270,13 @@ def fill(buffer_add, obs_dim, act_dim, n=20_000):
 def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ratio=None):
     extra = extra or {}
     replay_ratio = replay_ratio or (policy_update_interval if policy_update_interval > 1 else 20)
-    args = scaleac_state.Args(replay_ratio=replay_ratio, **extra)
-    agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE, -float(act_dim))
+    args = replace(scaleac_state.suite_defaults(scaleac_state.Args(replay_ratio=replay_ratio, **extra)),
+                   target_entropy=-float(act_dim))
+    agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE)
     rb = scaleac_state.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
     fill(rb.add, obs_dim, act_dim)
 
-    steps = [scaleac_state.make_update_step(agent, rb, args, with_actor) for with_actor in (False, True)]
+    update = scaleac_state.make_update_step(agent, rb, args)  # compiled / graphed with the flags
 
     def run(n_updates):
         # whole env steps, as the training loop makes them (Lines 5 and 14): replay_ratio critic
@@ -282,7 +284,7 @@ def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ra
         done = 0
         while done < n_updates:
             for n in range(1, args.replay_ratio + 1):
-                steps[n % policy_update_interval == 0 or n == args.replay_ratio]()
+                update(n % policy_update_interval == 0 or n == args.replay_ratio)
             done += args.replay_ratio
         return done
 
@@ -290,16 +292,16 @@ def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ra
 
 
 def make_sac(obs_dim, act_dim, extra=None):  # the MuJoCo default: the actor on the critics' mean (REDQ's code)
-    args = sac_rr.Args(**(extra or {}))
+    args = replace(sac_rr.suite_defaults(sac_rr.Args(**(extra or {}))), target_entropy=-float(act_dim))
     agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE)
     rb = sac_rr.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
     fill(rb.add, obs_dim, act_dim)
 
-    step = sac_rr.make_update_step(agent, rb, args)  # what the script runs (compiled / graphed with the flags)
+    update = sac_rr.make_update_step(agent, rb, args)  # what the script runs (compiled / graphed with the flags)
 
     def run(n_updates):
         for _ in range(n_updates):
-            step()
+            update(True)  # the actor with every update (policy_update_interval 1)
         return n_updates
 
     return run, 1
@@ -325,9 +327,8 @@ def make_plain(obs_dim, act_dim, num_critics, policy_update_interval, min_policy
 
 
 def make_pixel(act_dim=4):
-    args = scaleac_pixel.Args(batch_size=256)
-    resolved = scaleac_pixel.task_defaults(args)
-    agent = scaleac_pixel.VisualScaleAC((9, 84, 84), act_dim, args, DEVICE, resolved)
+    args = scaleac_pixel.task_defaults(scaleac_pixel.Args(batch_size=256))
+    agent = scaleac_pixel.VisualScaleAC((9, 84, 84), act_dim, args, DEVICE)
     rb = scaleac_pixel.FrameReplayBuffer(5000, (3, 84, 84), act_dim, 3, 3, 0.99, DEVICE)
     rng = np.random.default_rng(0)
     for episode in range(8):
@@ -335,16 +336,15 @@ def make_pixel(act_dim=4):
         for _ in range(500):
             rb.add(rng.uniform(-1, 1, act_dim), rng.standard_normal(), False, False,
                    rng.integers(0, 256, (3, 84, 84), dtype=np.uint8))
-    step = scaleac_pixel.make_update_step(agent, rb, args, with_actor=True)  # T_theta = 1
+    update = scaleac_pixel.make_update_step(agent, rb, args)  # each call on the heap, as the script's loop runs it
 
     def run(n_updates):
-        with scaleac_pixel.updates_on_the_heap(DEVICE):  # as the script's loop runs them
-            for _ in range(n_updates):
-                step()
+        for _ in range(n_updates):
+            update(True)  # T_theta = 1
         return n_updates
 
     def info():  # after some updates, so that the Adam moments exist
-        return {"bytes_per_slot": rb.bytes_per_slot(), "agent_bytes": serialized_bytes(scaleac_pixel.agent_state(agent))}
+        return {"bytes_per_slot": rb.bytes_per_slot(), "agent_bytes": serialized_bytes(agent.state_dict())}
 
     return run, 1, info
 
@@ -388,10 +388,11 @@ def run_throughput(threads, learning: int = 1500):
     sac_rr.train(sac_rr.Args(total_timesteps=steps, learning_starts=steps - 1, **common), run_dir=tempfile.mkdtemp())
     loop = steps / (time.perf_counter() - start)
     start = time.perf_counter()
-    out = sac_rr.train(sac_rr.Args(total_timesteps=1000 + learning, learning_starts=1000, **common),
-                       run_dir=tempfile.mkdtemp())
+    run_dir = tempfile.mkdtemp()
+    sac_rr.train(sac_rr.Args(total_timesteps=1000 + learning, learning_starts=1000, **common), run_dir=run_dir)
     whole = time.perf_counter() - start
-    return raw, loop, (1000 + learning) / whole, out["critic_updates"]
+    updates = torch.load(os.path.join(run_dir, sac_rr.CHECKPOINT_NAME), weights_only=True)["run"]["critic_updates"]
+    return raw, loop, (1000 + learning) / whole, updates
 
 
 def serialized_bytes(state) -> int:
@@ -404,21 +405,23 @@ def checkpoint_fixed_bytes():
     """Bytes of a checkpoint's agent part (networks, targets, initial parameters, Adam moments) with
     default flags; the replay buffer adds a fixed number of bytes per stored transition."""
     def state_agent(obs_dim, act_dim):
-        args = scaleac_state.Args()
-        agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"), -1.0)
+        args = replace(scaleac_state.suite_defaults(scaleac_state.Args()), target_entropy=-1.0)
+        agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
         rb = scaleac_state.ReplayBuffer(1000, obs_dim, act_dim, "cpu")
         fill(rb.add, obs_dim, act_dim, n=1000)
+        update = scaleac_state.make_update_step(agent, rb, args)
         for _ in range(2):  # so that the Adam moments exist
-            scaleac_state.make_update_step(agent, rb, args, with_actor=True)()
-        return serialized_bytes(scaleac_state.agent_state(agent))
+            update(True)
+        return serialized_bytes(agent.state_dict())
 
     rows = {f"scaleac_state {name}": (state_agent(*SIZES[name]), (2 * SIZES[name][0] + SIZES[name][1] + 2) * 4)
             for name in ("Hopper", "Humanoid")}
-    sac = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), sac_rr.Args(), torch.device("cpu"))
+    sac_args = replace(sac_rr.suite_defaults(sac_rr.Args()), target_entropy=-3.0)
+    sac = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), sac_args, torch.device("cpu"))
     rb = sac_rr.ReplayBuffer(1000, 11, 3, "cpu")
     fill(rb.add, 11, 3, n=1000)
-    sac.update(rb)
-    rows["sac_rr Hopper"] = (serialized_bytes(sac_rr.agent_state(sac)), (2 * 11 + 3 + 2) * 4)
+    sac.update(rb, with_actor=True)
+    rows["sac_rr Hopper"] = (serialized_bytes(sac.state_dict()), (2 * 11 + 3 + 2) * 4)
     return rows
 
 

@@ -131,8 +131,19 @@ def trained(module, args, run_dir=None) -> dict:
     finally:
         module.Run = original
     run = runs[-1]
-    out = {**vars(run.progress), **run.state, "stopped_by": stopped_by, "resolved": vars(run.args), "args": run.args,
-           "run_dir": run.dir, "checkpoint_path": run.path}
+    out = {**vars(run.progress), **run.state, "stopped_by": stopped_by, "resolved": vars(run.args),
+           "args": run.args, "run_dir": run.dir, "checkpoint_path": run.path}
     if "schedule" in run.state:
         out["adaptive_rr_switch"] = run.state["schedule"].switched_at
     return out
+
+
+def resolved_args(module, args, act_dim: int):
+    """The Args a run of `module` makes for an env of `act_dim` action dimensions: its suite (task) defaults
+    resolved, as Run does, for tests that build an agent without a run."""
+    import dataclasses
+
+    if hasattr(module, "task_defaults"):
+        return module.task_defaults(args)
+    resolved = module.suite_defaults(args)
+    return dataclasses.replace(resolved, target_entropy=module.resolve_target_entropy(resolved, act_dim))

@@ -271,7 +271,11 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     assert config["script"] == script and config["torch"] == torch.__version__
     assert config["commit"] is None if not head else config["commit"].split("+")[0] == head
     assert config["flags"] == json.loads(json.dumps(vars(args))) and config["resumes"] == []
-    assert config["resolved"] == json.loads(json.dumps(out["resolved"])) and config["resolved"]
+    # what the suite defaults changed from the flags as given, with the suite (pixels: the difficulty)
+    resolved = json.loads(json.dumps(out["resolved"]))
+    extra = {"scaleac_pixel": "difficulty"}.get(script, "suite")
+    assert config["resolved"].pop(extra) and config["resolved"] == {
+        k: v for k, v in resolved.items() if v != config["flags"][k]} and config["resolved"]
     step = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
     trained(module, module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
     with open(path) as f:
@@ -415,7 +419,7 @@ def test_a_pixel_model_file_loads_with_the_documented_code(tmp_path, rendering):
         for p, q in zip(network.parameters(), out["agent"].networks()[name].parameters()):
             assert torch.equal(p, q), name
     args = px.Args(**{**vars(agent.args), "eval_episodes": 1})
-    assert np.isfinite(px.evaluate(agent, px.make_env(args, 0, agent.resolved["camera_id"]), args, seed=0)[0])
+    assert np.isfinite(px.evaluate(agent, px.make_env(args, 0), args, seed=0)[0])
 
 
 def test_checkpoint_size_per_transition(tmp_path):
@@ -423,3 +427,34 @@ def test_checkpoint_size_per_transition(tmp_path):
     size = os.path.getsize(out["checkpoint_path"])
     per_transition = (2 * 11 + 3 + 2) * 4  # obs, next obs, action, reward, termination (float32)
     assert 2000 * per_transition <= size <= 2000 * per_transition + 3_000_000  # + networks and optimizer state
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("to", ["process", "process group"])
+def test_slurms_time_limit_signal_checkpoints_the_step_reached_and_the_requeue_resumes_there(tmp_path, script_path, to):
+    """Slurm's `--signal=USR2@300` reaches the training script itself (without `B:`, every process of the
+    job step, so the process group): the script finishes its step, checkpoints it (no periodic
+    checkpoint here) and exits with 128 + SIGUSR2; the requeued run resumes from that step."""
+    script = script_path("sac_rr.py")
+    args = [*COMMON, "--total-timesteps", "3000", "--checkpoint-interval", "0", "--exp-name", "usr2"]
+    proc = subprocess.Popen([sys.executable, script, *args], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)  # its own process group
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((tmp_path / "runs").glob("*__usr2__*/events.out.tfevents.*")):
+        time.sleep(0.05)
+    time.sleep(1.0)
+    if to == "process":
+        proc.send_signal(signal.SIGUSR2)
+    else:
+        os.killpg(proc.pid, signal.SIGUSR2)
+    assert proc.wait(timeout=120) == 128 + signal.SIGUSR2
+    run_dir = run_dir_of(tmp_path, "usr2")
+    assert f"stopped by signal {int(signal.SIGUSR2)}; resume with --resume {os.path.relpath(run_dir, tmp_path)}" in \
+        proc.stderr.read()
+    stopped_at = torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"]
+    assert 0 < stopped_at < 3000  # the step it had reached: no other checkpoint was written
+    requeued = start(script, ["--resume", str(run_dir), "--total-timesteps", str(stopped_at + 20)], tmp_path)
+    out, err = requeued.communicate(timeout=600)
+    assert requeued.returncode == 0, err
+    assert f"(resumed at global_step={stopped_at})" in out.splitlines()[0]
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["run"]["global_step"] == stopped_at + 20

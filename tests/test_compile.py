@@ -1,4 +1,6 @@
 """--compile computes what the eager update computes, for all three scripts (CPU; inductor needs a C compiler)."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -35,9 +37,10 @@ def assert_state_agents_close(eager, compiled) -> None:
 
 def build_scaleac(compile_flag):
     torch.manual_seed(0)
-    args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3, policy_update_interval=2,
-                   compile=compile_flag)
-    agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"), -2.0)
+    args = sa.suite_defaults(sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3,
+                                     policy_update_interval=2, compile=compile_flag))
+    args = replace(args, target_entropy=-2.0)
+    agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
     rb = fill_state_buffer(sa.ReplayBuffer(200, 5, 2, "cpu"), 200, 5, 2)
     return agent, rb, args
 
@@ -49,18 +52,20 @@ def test_compiled_scaleac_update_matches_eager(inductor_uses_torch_random):
     for p, q in zip(eager.qf.parameters(), compiled.qf.parameters()):
         assert torch.equal(p, q)
     def env_steps(agent, rb, args):  # 4 env steps of the training loop's Lines 5 and 14
-        steps = [sa.make_update_step(agent, rb, args, with_actor) for with_actor in (False, True)]
+        update = sa.make_update_step(agent, rb, args)
         for _ in range(4):
             for n in range(1, args.replay_ratio + 1):
-                stats = steps[n % args.policy_update_interval == 0 or n == args.replay_ratio]()
+                stats = update(n % args.policy_update_interval == 0 or n == args.replay_ratio)
         return stats
 
     torch.manual_seed(1)
     stats_e = env_steps(eager, rb_e, args_e)
     torch.manual_seed(1)
     stats_c = env_steps(compiled, rb_c, args_c)
-    torch.testing.assert_close(stats_c["qf_loss_sum"], stats_e["qf_loss_sum"], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
+    # qf_loss is the critics' mean MSE: their sum within the same tolerances as before
+    torch.testing.assert_close(stats_c["losses/qf_loss"], stats_e["losses/qf_loss"], rtol=1e-4,
+                               atol=1e-5 / args_e.num_critics)
+    torch.testing.assert_close(stats_c["losses/actor_loss"], stats_e["losses/actor_loss"], rtol=1e-4, atol=1e-5)
     assert_state_agents_close(eager, compiled)
 
 
@@ -69,17 +74,22 @@ def test_compiled_sac_update_matches_eager(inductor_uses_torch_random):
     agents = []
     for compile_flag in (False, True):
         torch.manual_seed(0)
-        args = sac_rr.Args(hidden_dim=32, batch_size=32, compile=compile_flag)
+        args = sac_rr.suite_defaults(sac_rr.Args(hidden_dim=32, batch_size=32, compile=compile_flag))
+        args = replace(args, target_entropy=-2.0)
         agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
         rb = fill_state_buffer(sac_rr.ReplayBuffer(200, 5, 2, "cpu"), 200, 5, 2)
         torch.manual_seed(1)
-        step = sac_rr.make_update_step(agent, rb, args)
+        update = sac_rr.make_update_step(agent, rb, args)
         for _ in range(6):
-            stats = step()
+            stats = update(True)
         agents.append((agent, stats))
     (eager, stats_e), (compiled, stats_c) = agents
-    torch.testing.assert_close(stats_c["qf_losses"], stats_e["qf_losses"], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
+
+    def qf_losses(stats):  # each critic's MSE
+        return torch.stack([stats["losses/qf1_loss"], stats["losses/qf2_loss"]])
+
+    torch.testing.assert_close(qf_losses(stats_c), qf_losses(stats_e), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(stats_c["losses/actor_loss"], stats_e["losses/actor_loss"], rtol=1e-4, atol=1e-5)
     assert_state_agents_close(eager, compiled)
 
 
@@ -90,21 +100,23 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
     results = []
     for compile_flag in (False, True):
         torch.manual_seed(0)
-        args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, compile=compile_flag)
-        resolved = px.task_defaults(args)
-        agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), resolved)  # small frames: a quick compile
-        rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
+        args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8,
+                                        compile=compile_flag))
+        agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"))  # small frames: a quick compile
+        rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, torch.device("cpu")), act_dim=2)
         torch.manual_seed(1)
-        step = px.make_update_step(agent, rb, args, with_actor=True)
+        update = px.make_update_step(agent, rb, args)
         for _ in range(3):
-            stats = step()
+            stats = update(True)
         results.append((agent, stats))
     (eager, stats_e), (compiled, stats_c) = results
-    torch.testing.assert_close(stats_c["qf_loss_sum"], stats_e["qf_loss_sum"], rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(stats_c["actor_loss"], stats_e["actor_loss"], rtol=1e-4, atol=1e-5)
+    # qf_loss is the heads' mean MSE: their sum within the same tolerances as before
+    torch.testing.assert_close(stats_c["losses/qf_loss"], stats_e["losses/qf_loss"], rtol=1e-4,
+                               atol=1e-5 / eager.args.num_critics)
+    torch.testing.assert_close(stats_c["losses/actor_loss"], stats_e["losses/actor_loss"], rtol=1e-4, atol=1e-5)
     # an Adam step moves a weight by at most about lr: a rounding-level gradient of the other sign
     # can put the two runs 2 lr apart per step on such a weight, and no further
-    bound = 2 * px.task_defaults(eager.args)["lr"] * 3
+    bound = 2 * eager.args.lr * 3
     for name in ["encoder", "critic", "actor"]:
         far, total = 0, 0
         for p, q in zip(getattr(eager, name).parameters(), getattr(compiled, name).parameters()):
@@ -133,13 +145,13 @@ def test_dynamo_splits_an_update_into_a_bounded_number_of_graphs(module):
     breaks (a host read, an untraceable call) raises the count above today's."""
     torch.manual_seed(0)
     args = module.Args(hidden_dim=16, batch_size=16, **({"num_critics": 3} if module is sa else {}))
+    args = replace(module.suite_defaults(args), target_entropy=-2.0)
     cls = module.SAC if module is sac_rr else module.ScaleAC
-    extra = (-2.0,) if module is sa else ()
-    agent = cls(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"), *extra)
+    agent = cls(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
     rb = fill_state_buffer(module.ReplayBuffer(100, 5, 2, "cpu"), 100, 5, 2)
-    step = module.make_update_step(agent, rb, args, with_actor=True)  # eager: explain does the tracing
-    step()
-    explained = torch._dynamo.explain(step)()
+    update = module.make_update_step(agent, rb, args)  # eager: explain does the tracing
+    update(True)
+    explained = torch._dynamo.explain(lambda: update(True))()
     max_graphs, max_breaks = MAX_GRAPHS_AND_BREAKS[module.SCRIPT]
     assert explained.graph_count <= max_graphs and explained.graph_break_count <= max_breaks, explained.break_reasons
     assert explained.graph_count >= 1

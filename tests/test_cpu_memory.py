@@ -20,7 +20,7 @@ except (OSError, AttributeError):
 pytestmark = pytest.mark.skipif(not GLIBC, reason="the settings are glibc's (Linux); elsewhere they do nothing")
 
 COMMON = r"""
-import contextlib, resource, sys
+import dataclasses, resource, sys
 import numpy as np, torch
 sys.path.insert(0, sys.argv[1])
 torch.set_num_threads(1)
@@ -39,17 +39,18 @@ STATE_PROBE = COMMON + r"""
 import scaleac_state as S
 if tuned:
     S.keep_freed_cpu_memory()
-args = S.Args(replay_ratio=5, policy_update_interval=5)  # the default sizes: N = 10, 2x256, batch 256
-agent = S.ScaleAC(11, 3, -np.ones(3), np.ones(3), args, torch.device("cpu"), -3.0)
+args = S.suite_defaults(S.Args(replay_ratio=5, policy_update_interval=5))  # the default sizes: N = 10, 2x256, batch 256
+args = dataclasses.replace(args, target_entropy=-3.0)
+agent = S.ScaleAC(11, 3, -np.ones(3), np.ones(3), args, torch.device("cpu"))
 rb = S.ReplayBuffer(2000, 11, 3, "cpu")
 for _ in range(1000):
     rb.add(rng.standard_normal(11), rng.uniform(-1, 1, 3), 0.0, rng.standard_normal(11), False)
-steps = [S.make_update_step(agent, rb, args, with_actor=w) for w in (False, True)]
+update = S.make_update_step(agent, rb, args)
 
 
 def env_step_updates():  # the training loop's Lines 5 and 14: 5 critic updates, the actor with the 5th
     for n in range(1, 6):
-        steps[n == 5]()
+        update(n == 5)
 
 
 env_step_updates()  # warm-up: Adam state, first allocations
@@ -68,19 +69,17 @@ import scaleac_pixel as P
 if tuned:
     P.keep_freed_cpu_memory()
 device = torch.device("cpu")
-args = P.Args(batch_size=256)  # the encoder's activations at batch 256 are above glibc's mmap thresholds
-agent = P.VisualScaleAC((9, 84, 84), 1, args, device, P.task_defaults(args))
+args = P.task_defaults(P.Args(batch_size=256))  # the encoder's activations at batch 256: above glibc's mmap thresholds
+agent = P.VisualScaleAC((9, 84, 84), 1, args, device)
 rb = P.FrameReplayBuffer(600, (3, 84, 84), 1, 3, 3, 0.99, device)
 rb.add_first(rng.integers(0, 256, (3, 84, 84), dtype=np.uint8))
 for _ in range(500):
     rb.add(rng.uniform(-1, 1, 1), 0.0, False, False, rng.integers(0, 256, (3, 84, 84), dtype=np.uint8))
-step = P.make_update_step(agent, rb, args, with_actor=True)
-updates = (lambda: P.updates_on_the_heap(device)) if tuned else contextlib.nullcontext
-with updates():
-    step()  # warm-up
+update = P.make_update_step(agent, rb, args)  # each call on the heap (updates_on_the_heap), as train() runs it
+step = (lambda: update(True)) if tuned else (lambda: agent.update(rb, True))  # default: the bare update
+step()  # warm-up
 start = faults()
-with updates():
-    step()
+step()
 per_update = faults() - start
 before = resident_bytes()
 block = torch.ones(64 * 2**20 // 4)  # allocated outside the updates: mapped, and unmapped when freed

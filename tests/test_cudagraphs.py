@@ -11,7 +11,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, fill_state_buffer, trained
+from conftest import fill_pixel_buffer, fill_state_buffer, resolved_args, trained
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 CUDA = torch.device("cuda")
@@ -68,20 +68,20 @@ def check_no_host_sync(step):
 
 def scaleac_step(with_actor):
     torch.manual_seed(0)
-    args = sa.Args(num_critics=4, hidden_dim=32, batch_size=32, cudagraphs=True)
-    agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, CUDA, -2.0)
+    args = resolved_args(sa, sa.Args(num_critics=4, hidden_dim=32, batch_size=32, cudagraphs=True), 2)
+    agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, CUDA)
     rb = sa.ReplayBuffer(600, 5, 2, CUDA)
     fill_state_buffer(rb, 100, 5, 2)
-    return agent, sa.make_update_step(agent, rb, args, with_actor=with_actor), rb
+    return agent, sa.make_update_step(agent, rb, args).steps[with_actor], rb
 
 
 def sac_step():
     torch.manual_seed(0)
-    args = sac_rr.Args(hidden_dim=32, batch_size=32, cudagraphs=True)
+    args = resolved_args(sac_rr, sac_rr.Args(hidden_dim=32, batch_size=32, cudagraphs=True), 2)
     agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, CUDA)
     rb = sac_rr.ReplayBuffer(600, 5, 2, CUDA)
     fill_state_buffer(rb, 100, 5, 2)
-    return agent, sac_rr.make_update_step(agent, rb, args), rb
+    return agent, sac_rr.make_update_step(agent, rb, args).steps[True], rb
 
 
 def pixel_step(initial_capacity=16_384):
@@ -89,11 +89,11 @@ def pixel_step(initial_capacity=16_384):
     # deterministic cuDNN: the eager replay of the same update must agree to the tolerance below,
     # which a non-deterministic convolution backward can exceed after an Adam step
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
-    args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA, px.task_defaults(args))
+    args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True))
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA)
     rb = px.FrameReplayBuffer(2000, (3, 32, 32), 2, 3, 3, 0.99, CUDA, initial_capacity=initial_capacity)
     fill_pixel_buffer(rb, act_dim=2)
-    return agent, px.make_update_step(agent, rb, args, with_actor=True), rb
+    return agent, px.make_update_step(agent, rb, args).steps[True], rb
 
 
 BUILDS = {"scaleac_state critic": lambda: scaleac_step(False), "scaleac_state critic+actor": lambda: scaleac_step(True),
@@ -140,7 +140,9 @@ def test_short_cudagraphs_runs(tmp_path):
 def assert_trained(agent, initial: dict):
     """Every network the graphs update moved from its initial parameters and is finite: a graph
     that replays nothing, or the wrong tensors, leaves them where they started."""
-    for name, params in agent.param_groups().items():
+    networks = {"actor": agent.actor, "qf": agent.qf, "qf_target": agent.qf_target}
+    groups = {**{name: list(m.parameters()) for name, m in networks.items()}, "log_alpha": [agent.log_alpha]}
+    for name, params in groups.items():
         assert all(torch.isfinite(p).all() for p in params), name
         if name in initial:
             assert any(not torch.equal(p, p0) for p, p0 in zip(params, initial[name])), f"{name} never moved"

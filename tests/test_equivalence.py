@@ -1,6 +1,7 @@
 """The optimised updates compute what the plain reference of benchmark/update_speed.py computes."""
 import importlib.util
 import os
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -49,8 +50,8 @@ def batch(g, obs_dim, act_dim, batch_size=64):
 def test_scaleac_update_equals_plain_redq(policy_update_interval):
     torch.manual_seed(0)
     obs_dim, act_dim, n = 6, 2, 5
-    args = sa.Args(num_critics=n, num_min_critics=2, hidden_dim=32)
-    agent = sa.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"), -2.0)
+    args = replace(sa.suite_defaults(sa.Args(num_critics=n, num_min_critics=2, hidden_dim=32)), target_entropy=-2.0)
+    agent = sa.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
     plain = update_speed.PlainREDQ(obs_dim, act_dim, num_critics=n, num_min=2, hidden=32, target_entropy=-2.0)
     copy_into_plain(agent, plain)
     g = torch.Generator().manual_seed(1)
@@ -73,8 +74,8 @@ def test_sac_update_equals_plain_sac(actor_q):
     MuJoCo default; min: SR-SAC's and CleanRL's SAC, the DMC default."""
     torch.manual_seed(0)
     obs_dim, act_dim = 5, 3
-    agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), sac_rr.Args(hidden_dim=32),
-                       torch.device("cpu"), actor_q=actor_q)
+    args = replace(sac_rr.suite_defaults(sac_rr.Args(hidden_dim=32, actor_q=actor_q)), target_entropy=-3.0)
+    agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
     plain = update_speed.PlainREDQ(obs_dim, act_dim, num_critics=2, num_min=2, hidden=32, target_entropy=-3.0,
                                    min_policy=actor_q == "min")
     copy_into_plain(agent, plain)

@@ -1,6 +1,7 @@
 """What the paper's figures compare must be what the scripts compute: measurement order, measuring
 without side effects, the baselines' schedules and defaults, uniform replay, and the paper's
 pieces checked where the training loop uses them."""
+import dataclasses
 import itertools
 import math
 import os
@@ -41,7 +42,16 @@ def pixel_args(**overrides):
 
 
 def params_of(agent) -> dict:
-    return {name: [p.detach().clone() for p in params] for name, params in agent.param_groups().items()}
+    """Every parameter of an agent, by network."""
+    if isinstance(agent, sa.ScaleAC):
+        groups = {"actor": agent.actor.parameters(), "critic": agent.qf.parameters(),
+                  "critic_target": agent.qf_target.parameters(), "log_alpha": [agent.log_alpha]}
+    elif isinstance(agent, px.VisualScaleAC):
+        groups = {**{name: m.parameters() for name, m in agent.networks().items()},
+                  "critic_target": agent.critic_target.parameters()}
+    else:
+        groups = agent.param_groups()
+    return {name: [p.detach().clone() for p in params] for name, params in groups.items()}
 
 
 def assert_same_params(a: dict, b: dict):
@@ -180,7 +190,7 @@ def test_sr_sac_reset_points_equal_the_reference_loops_at_every_ratio_of_its_swe
     (RR 128: 30000, 55000, 80000 on both; without the head start DMC would wait for 35000, and with
     it MuJoCo would reset at 25000)."""
     args = sac_rr.Args(env_id=env_id, replay_ratio=replay_ratio, reset_interval=2_560_000)
-    learning_starts = sac_rr.suite_defaults(args)["learning_starts"]
+    learning_starts = sac_rr.suite_defaults(args).learning_starts
     last_step = learning_starts + 3 * 2_560_000 // replay_ratio + 20_000  # three resets and more
     dmc = env_id == "humanoid-run"
     expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step,
@@ -237,7 +247,8 @@ def test_sac_policy_update_interval_follows_redq(monkeypatch):
 # Suite defaults of the codebases the paper ran on
 # ------------------------------------------------------------------------------------------
 def suite_defaults_with_entropy(module, args, act_dim: int) -> dict:
-    return {**module.suite_defaults(args), "target_entropy": module.resolve_target_entropy(args, act_dim)}
+    return {**vars(module.suite_defaults(args)), "target_entropy": module.resolve_target_entropy(args, act_dim),
+            "dmc": module.is_dmc(args.env_id)}
 
 
 def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
@@ -247,17 +258,17 @@ def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
         other = suite_defaults_with_entropy(module, module.Args(env_id="InvertedPendulum-v5"), act_dim=1)
         assert other["target_entropy"] == -1.0  # -|A| where REDQ's table has no entry
         dmc = suite_defaults_with_entropy(module, module.Args(env_id="humanoid-run"), act_dim=21)
-        assert (dmc["suite"], dmc["learning_starts"], dmc["target_entropy"]) == ("dmc", 10_000, -10.5)  # SR-SAC's
+        assert (dmc["dmc"], dmc["learning_starts"], dmc["target_entropy"]) == (True, 10_000, -10.5)  # SR-SAC's
         given = suite_defaults_with_entropy(
             module, module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), act_dim=21)
         assert (given["learning_starts"], given["target_entropy"]) == (7, -3.0)
     # the run uses what suite_defaults resolves (a stand-in resolves 37 for the 10000 above, checked there)
     resolve = sac_rr.suite_defaults
-    monkeypatch.setattr(sac_rr, "suite_defaults", lambda args: {**resolve(args), "learning_starts": 37})
+    monkeypatch.setattr(sac_rr, "suite_defaults", lambda args: dataclasses.replace(resolve(args), learning_starts=37))
     out = trained(sac_rr, state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=40, learning_starts=None,
                                   batch_size=16, replay_ratio=1))
     assert out["critic_updates"] == 3 and out["resolved"]["learning_starts"] == 37
-    assert out["agent"].target_entropy == -0.5
+    assert out["agent"].args.target_entropy == -0.5
 
 
 @pytest.mark.parametrize("env_id, expected", [("Hopper-v5", "mean"), ("cartpole-swingup", "min")])
@@ -266,14 +277,14 @@ def test_sac_actor_q_follows_the_suites_codebase(env_id, expected, tmp_path):
     the run uses it and logs it with the resolved hyperparameters; the flag overrides it."""
     out = trained(sac_rr, state_args(sac_rr, env_id=env_id, total_timesteps=102, learning_starts=100, replay_ratio=1),
                        run_dir=str(tmp_path / "run"))
-    assert out["resolved"]["actor_q"] == out["agent"].actor_q == expected
+    assert out["resolved"]["actor_q"] == out["agent"].args.actor_q == expected
     from tbparse import SummaryReader
 
     text = SummaryReader(str(tmp_path / "run")).text
     table = text[text.tag == "hyperparameters"].value.iloc[0]
     assert f"|resolved_actor_q|{expected}|" in table
     other = {"mean": "min", "min": "mean"}[expected]
-    assert sac_rr.suite_defaults(sac_rr.Args(env_id=env_id, actor_q=other))["actor_q"] == other
+    assert sac_rr.suite_defaults(sac_rr.Args(env_id=env_id, actor_q=other)).actor_q == other
 
 
 # ------------------------------------------------------------------------------------------
@@ -291,9 +302,9 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
     head: gain 1), zero biases, log sigma squashed into [-10, 2] by a tanh. On MuJoCo (REDQ's code):
     Xavier-uniform weights, log sigma clamped into [-20, 2]. An explicit --network-style wins."""
     torch.manual_seed(0)
-    assert module.suite_defaults(module.Args(env_id="cheetah-run"))["network_style"] == "sr-sac"
-    assert module.suite_defaults(module.Args(env_id="Hopper-v5"))["network_style"] == "redq"
-    assert module.suite_defaults(module.Args(env_id="cheetah-run", network_style="redq"))["network_style"] == "redq"
+    assert module.suite_defaults(module.Args(env_id="cheetah-run")).network_style == "sr-sac"
+    assert module.suite_defaults(module.Args(env_id="Hopper-v5")).network_style == "redq"
+    assert module.suite_defaults(module.Args(env_id="cheetah-run", network_style="redq")).network_style == "redq"
     actor = module.Actor(17, 6, 64, -np.ones(6), np.ones(6), "sr-sac")
     for layer, gain in [(actor.fc1, math.sqrt(2)), (actor.fc2, math.sqrt(2)), (actor.fc_mean, math.sqrt(2)),
                         (actor.fc_log_std, 1.0)]:
@@ -331,8 +342,9 @@ def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering
     monkeypatch.setattr(module, resolver, lambda args: calls.append(args.env_id) or real(args))
     args = pixel_args(total_timesteps=45) if module is px else state_args(module, total_timesteps=110)
     out = trained(module, args, run_dir=str(tmp_path / "run"))
-    expected = real(args)
-    assert len(calls) == 1 and {key: out["resolved"][key] for key in expected} == expected
+    expected = vars(real(args))
+    assert len(calls) == 1 and {key: out["resolved"][key] for key in expected if key != "target_entropy"} == {
+        key: value for key, value in expected.items() if key != "target_entropy"}
 
 
 def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path, rendering):
@@ -359,31 +371,31 @@ def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path
 
 def test_drqv2_task_overrides_and_difficulty():
     walker = px.task_defaults(px.Args(env_id="walker-stand"))
-    assert (walker["n_step"], walker["batch_size"], walker["difficulty"], walker["std_schedule_steps"]) == (
+    assert (walker.n_step, walker.batch_size, px.difficulty("walker-stand"), walker.std_schedule_steps) == (
         1, 512, "easy", 100_000)
     hopper = px.task_defaults(px.Args(env_id="hopper-hop"))
-    assert (hopper["n_step"], hopper["batch_size"], hopper["difficulty"], hopper["std_schedule_steps"]) == (
+    assert (hopper.n_step, hopper.batch_size, px.difficulty("hopper-hop"), hopper.std_schedule_steps) == (
         3, 256, "medium", 500_000)
     reacher = px.task_defaults(px.Args(env_id="reacher-hard"))
-    assert (reacher["n_step"], reacher["batch_size"], reacher["difficulty"]) == (3, 256, "medium")
-    assert px.task_defaults(px.Args(env_id="reacher-easy"))["difficulty"] == "medium"
-    assert px.task_defaults(px.Args(env_id="quadruped-run"))["buffer_size"] == 100_000
-    assert px.task_defaults(px.Args(env_id="walker-run"))["n_step"] == 1
+    assert (reacher.n_step, reacher.batch_size, px.difficulty("reacher-hard")) == (3, 256, "medium")
+    assert px.difficulty("reacher-easy") == "medium"
+    assert px.task_defaults(px.Args(env_id="quadruped-run")).buffer_size == 100_000
+    assert px.task_defaults(px.Args(env_id="walker-run")).n_step == 1
     humanoid = px.task_defaults(px.Args(env_id="humanoid-walk"))
-    assert (humanoid["lr"], humanoid["feature_dim"], humanoid["difficulty"]) == (8e-5, 100, "hard")
+    assert (humanoid.lr, humanoid.feature_dim, px.difficulty("humanoid-walk")) == (8e-5, 100, "hard")
     given = px.task_defaults(px.Args(env_id="walker-stand", n_step=3, batch_size=64))
-    assert (given["n_step"], given["batch_size"]) == (3, 64)
+    assert (given.n_step, given.batch_size) == (3, 64)
 
 
 def test_the_update_step_samples_the_resolved_batch_size(monkeypatch):
     args = pixel_args(env_id="walker-stand", batch_size=None, num_critics=2)
     resolved = px.task_defaults(args)
-    agent = px.VisualScaleAC((9, 32, 32), 6, args, torch.device("cpu"), resolved)
-    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 6, 3, resolved["n_step"], 0.99, "cpu"), act_dim=6)
+    agent = px.VisualScaleAC((9, 32, 32), 6, resolved, torch.device("cpu"))
+    rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 6, 3, resolved.n_step, 0.99, "cpu"), act_dim=6)
     sizes = []
     original = px.FrameReplayBuffer.sample
     monkeypatch.setattr(px.FrameReplayBuffer, "sample", lambda self, b, g=None: sizes.append(b) or original(self, b, g))
-    px.make_update_step(agent, rb, args, with_actor=True)()
+    px.make_update_step(agent, rb, resolved)(True)
     assert sizes == [512] and rb.n_step == 1
 
 
@@ -446,15 +458,13 @@ def record_around_events(monkeypatch, module, train_seed):
     before the next env step (the training env's step): whatever changes in between is the
     step's event (S&P or reset), and nothing else."""
     after_updates, before_next_step, holder = {}, {}, {}
-    name = "check_finite" if hasattr(module, "check_finite") else "guard_finite"
-    original_guard = getattr(module, name)
+    original_guard = module.Run.after_updates
 
-    def guard(*a, **k):
-        agent, global_step = (a[1], a[2]) if name == "check_finite" else (a[0], a[1])
+    def guard(run, *a, **k):
+        agent, global_step = run.state["agent"], run.progress.global_step
         holder["agent"], holder["step"] = agent, global_step
-        if not k.get("check_params"):
-            after_updates[global_step] = params_of(agent)
-        return original_guard(*a, **k)
+        after_updates[global_step] = params_of(agent)
+        return original_guard(run, *a, **k)
 
     def hook():
         if "agent" in holder:
@@ -467,7 +477,7 @@ def record_around_events(monkeypatch, module, train_seed):
         seed = a[1] if len(a) > 1 else k["seed"]
         return StepHook(env, hook) if seed == train_seed else env
 
-    monkeypatch.setattr(module, name, guard)
+    monkeypatch.setattr(module.Run, "after_updates", guard)
     monkeypatch.setattr(module, "make_env", make_env)
     return after_updates, before_next_step
 
@@ -574,7 +584,7 @@ def find_shift(shifted: torch.Tensor, image: torch.Tensor, pad: int = 4):
 def test_pixel_updates_consume_independently_shifted_minibatches(monkeypatch, augmentation):
     torch.manual_seed(0)
     args = pixel_args(augmentation=augmentation, batch_size=16)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
     samples, encoder_inputs = [], []
     original_sample = px.FrameReplayBuffer.sample
@@ -583,7 +593,7 @@ def test_pixel_updates_consume_independently_shifted_minibatches(monkeypatch, au
     original_forward = px.Encoder.forward
     monkeypatch.setattr(px.Encoder, "forward", lambda self, obs: encoder_inputs.append(obs.clone()) or
                         original_forward(self, obs))
-    px.make_update_step(agent, rb, args, with_actor=True)()
+    px.make_update_step(agent, rb, args)(True)
     (data,) = samples
     obs_in, next_obs_in = encoder_inputs  # the update encodes obs, then next obs
     if not augmentation:
@@ -634,7 +644,7 @@ def test_state_target_critics_are_redrawn_uniformly_for_every_update(monkeypatch
 def test_pixel_target_heads_are_redrawn_uniformly_for_every_update(monkeypatch):
     torch.manual_seed(0)
     args = pixel_args(num_critics=4, num_min_critics=2, batch_size=4, hidden_dim=8, feature_dim=4)
-    agent = px.VisualScaleAC((9, 16, 16), 2, args, torch.device("cpu"), px.task_defaults(args))
+    agent = px.VisualScaleAC((9, 16, 16), 2, px.task_defaults(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 16, 16), 2, 3, 3, 0.99, "cpu"), act_dim=2, frame_size=16)
     draws = []
     original = px.Critic.forward
@@ -645,9 +655,9 @@ def test_pixel_target_heads_are_redrawn_uniformly_for_every_update(monkeypatch):
         return original(self, h, action, members)
 
     monkeypatch.setattr(px.Critic, "forward", recording)
-    step = px.make_update_step(agent, rb, args, with_actor=False)
+    update = px.make_update_step(agent, rb, args)
     for _ in range(600):
-        step()
+        update(False)
     assert len(draws) == 600
     assert chi_square_uniform(subset_counts(draws, 4, 2)) < CHI2_999[5]
 
@@ -730,12 +740,12 @@ def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch, actor_q):
     torch.manual_seed(0)
     args = pixel_args(num_critics=2, num_min_critics=2, actor_q=actor_q, batch_size=16, hidden_dim=32, feature_dim=8)
     resolved = px.task_defaults(args)
-    ours = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), resolved)
+    ours = px.VisualScaleAC((9, 32, 32), 2, resolved, torch.device("cpu"))
     ours.std.fill_(0.6)
     with torch.no_grad():  # a target critic unlike the online one, so the update direction shows
         for p in ours.critic_target.parameters():
             p.add_(torch.randn_like(p) * 0.05)
-    plain = PlainDrQv2(ours, resolved["lr"])
+    plain = PlainDrQv2(ours, resolved.lr)
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2, steps=80)
     g = torch.Generator().manual_seed(1)
     for _ in range(3):
@@ -750,7 +760,7 @@ def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch, actor_q):
         original_sample_action = px_sample_action
         monkeypatch.setattr(px, "sample_action", lambda mu, std, clip, noise=None: original_sample_action(
             mu, std, clip, queue_noise.pop(0)))
-        px.make_update_step(ours, rb, args, with_actor=True)()
+        px.make_update_step(ours, rb, args)(True)
         assert not queue_shifts and not queue_noise  # both shifts and both noises were used
         obs = px_random_shift(batch["obs"].float(), 4, shifts[0])
         next_obs = px_random_shift(batch["next_obs"].float(), 4, shifts[1])

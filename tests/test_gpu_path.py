@@ -11,7 +11,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_state_buffer
+from conftest import fill_state_buffer, resolved_args
 from test_scaleac_pixel import make_agent as make_pixel_agent
 from test_scaleac_pixel import one_update as one_pixel_update
 
@@ -82,24 +82,24 @@ def test_graph_is_recorded_once_after_its_warmup(module, fake_cuda):
 
 
 def checkpointed_agent(module):
-    """(agent, its agent_state) after two updates, so that Adam has moments and step counts."""
+    """(agent, its state_dict) after two updates, so that Adam has moments and step counts."""
     torch.manual_seed(0)
     if module is px:
         agent, args = make_pixel_agent()
         one_pixel_update(agent, args)
         one_pixel_update(agent, args)
-        return agent, module.agent_state(agent), lambda: make_pixel_agent()[0]
-    args = module.Args(env_id="Hopper-v5", batch_size=16, hidden_dim=16, num_threads=1)
+        return agent, agent.state_dict(), lambda: make_pixel_agent()[0]
+    args = resolved_args(module, module.Args(env_id="Hopper-v5", batch_size=16, hidden_dim=16, num_threads=1), 2)
 
     def build():
         agent_class = module.SAC if module is sac_rr else module.ScaleAC
-        return agent_class(4, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"), -1.0)
+        return agent_class(4, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
 
     agent = build()
     rb = fill_state_buffer(module.ReplayBuffer(64, 4, 2, "cpu"), 64, 4, 2)
-    step = module.make_update_step(agent, rb, args, with_actor=True)
-    step(), step()
-    return agent, module.agent_state(agent), build
+    update = module.make_update_step(agent, rb, args)
+    update(True), update(True)
+    return agent, agent.state_dict(), build
 
 
 def all_optimizers(module, agent):
@@ -119,14 +119,14 @@ def test_resume_keeps_this_runs_capturable_flag(module):
     for opt in all_optimizers(module, resumed):
         for group in opt.param_groups:
             group["capturable"] = True  # what --cudagraphs builds
-    module.load_agent_state(resumed, state)
+    resumed.load_state_dict(module.with_run_optimizer_flags(state, resumed.state_dict()))  # as Run.restore does
     for opt, before in zip(all_optimizers(module, resumed), saved):
         assert all(group["capturable"] for group in opt.param_groups)
         for param_state, saved_state in zip(opt.state.values(), before["state"].values()):
             torch.testing.assert_close(param_state["exp_avg"], saved_state["exp_avg"])  # the moments came back
             assert float(param_state["step"]) == float(saved_state["step"])
     again = build()  # and the other way: an eager run from a capturable checkpoint stays eager
-    module.load_agent_state(again, module.agent_state(resumed))
+    again.load_state_dict(module.with_run_optimizer_flags(resumed.state_dict(), again.state_dict()))
     assert all(not group["capturable"] for opt in all_optimizers(module, again) for group in opt.param_groups)
 
 
@@ -153,7 +153,7 @@ def test_deterministic_mode_leaves_new_memory_untouched(module):
 @pytest.mark.parametrize("module", [sac_rr, sa])
 def test_checkpointed_buffer_is_a_compact_host_copy(module):
     rb = fill_state_buffer(module.ReplayBuffer(1000, 4, 2, "cpu"), 10, 4, 2)
-    state = module.buffer_state(rb)
+    state = rb.state_dict()
     for name in module.BUFFER_FIELDS:
         tensor = state[name]
         assert tensor.device.type == "cpu" and tensor.shape[0] == 10

@@ -21,7 +21,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, fill_state_buffer, trained
+from conftest import fill_pixel_buffer, fill_state_buffer, resolved_args, trained
 from test_checkpoint import agent_tensors
 
 CUDA = torch.cuda.is_available()
@@ -40,18 +40,17 @@ def report(line: str) -> None:
 
 def state_agent(module, **extra):
     torch.manual_seed(0)
-    args = module.Args(hidden_dim=32, batch_size=32, **extra)
+    args = resolved_args(module, module.Args(hidden_dim=32, batch_size=32, **extra), 2)
     cls = module.SAC if module is sac_rr else module.ScaleAC
-    target_entropy = (-2.0,) if module is sa else ()
-    agent = cls(5, 2, -np.ones(2), np.ones(2), args, DEVICE, *target_entropy)
+    agent = cls(5, 2, -np.ones(2), np.ones(2), args, DEVICE)
     rb = fill_state_buffer(module.ReplayBuffer(600, 5, 2, DEVICE), 300, 5, 2)
     return agent, rb, args
 
 
 def pixel_agent(**extra):
     torch.manual_seed(0)
-    args = px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, **extra)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, DEVICE, px.task_defaults(args))
+    args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, **extra))
+    agent = px.VisualScaleAC((9, 32, 32), 2, args, DEVICE)
     rb = fill_pixel_buffer(px.FrameReplayBuffer(2000, (3, 32, 32), 2, 3, 3, 0.99, DEVICE), act_dim=2)
     return agent, rb, args
 
@@ -78,9 +77,9 @@ def strict_determinism():
 def test_updates_under_strict_determinism(name, graphed, strict_determinism):
     agent, rb, args = BUILDS[name](cudagraphs=graphed)
     module = MODULES[name]
-    step = module.make_update_step(agent, rb, args, with_actor=True)
+    update = module.make_update_step(agent, rb, args)
     for _ in range(6):  # with --cudagraphs: warm-ups, the capture, replays
-        stats = step()
+        stats = update(True)
     assert all(bool(torch.isfinite(v).all()) for v in stats.values())
 
 
@@ -114,10 +113,8 @@ def event(name, agent):
     """The run's event between graph replays: S&P (with the optimizer reset) or SR-SAC's reset."""
     if name == "sac_rr":
         agent.reset()
-    elif name == "scaleac_state":
-        agent.shrink_perturb("critic+actor")
     else:
-        agent.shrink_perturb(agent.args.shrink_perturb_networks)
+        agent.shrink_perturb()
 
 
 @needs_cuda
@@ -125,9 +122,10 @@ def event(name, agent):
 def test_a_replay_after_an_event_computes_the_eager_update(name):
     from test_cudagraphs import state_tensors
 
-    extra = {} if name == "sac_rr" else {"shrink_perturb_optimizer": "reset"}
+    extra = {"sac_rr": {}, "scaleac_state": {"shrink_perturb_optimizer": "reset", "shrink_perturb_networks": "critic+actor"},
+             "scaleac_pixel": {"shrink_perturb_optimizer": "reset"}}[name]
     agent, rb, args = BUILDS[name](cudagraphs=True, **extra)
-    step = MODULES[name].make_update_step(agent, rb, args, with_actor=True)
+    step = MODULES[name].make_update_step(agent, rb, args).steps[True]
     for _ in range(5):
         step()
     event(name, agent)

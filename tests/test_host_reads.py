@@ -4,9 +4,9 @@ None may happen inside an update, and at most one per env step outside them (the
 at the last update's losses) on a step that logs, measures, evaluates and checkpoints nothing."""
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from conftest import trained
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import sac_rr
 import scaleac_pixel as px
@@ -41,10 +41,10 @@ def count_reads(module, args, monkeypatch) -> tuple:
     def counted_make_update_step(*a, **k):
         step = make_update_step(*a, **k)
 
-        def counted():
+        def counted(with_actor):
             counter.in_update = True
             try:
-                return step()
+                return step(with_actor)
             finally:
                 counter.in_update = False
                 updates.append(1)

@@ -1,4 +1,5 @@
 import os
+import signal
 import subprocess
 import sys
 
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 import sac_rr
-from conftest import assert_console_lines, read_scalars, trained
+from conftest import assert_console_lines, read_scalars, resolved_args, trained
 
 
 def tiny_args(**overrides):
@@ -107,12 +108,12 @@ def filled_buffer(n=500, obs_dim=4, act_dim=2):
 def test_reset_restores_initial_parameters_and_optimizer_state():
     torch.manual_seed(0)
     args = tiny_args()
-    agent = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
+    agent = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), resolved_args(sac_rr, args, 2), torch.device("cpu"))
     initial = {k: [p.clone() for p in v] for k, v in agent.param_groups().items()}
     rb = filled_buffer()
     buffer_before = {k: v[: rb.size].clone() for k, v in vars(rb).items() if torch.is_tensor(v) and v.dim() > 0}
     for _ in range(5):
-        agent.update(rb)
+        agent.update(rb, with_actor=True)
     assert not torch.equal(agent.qf.fc1.weight, initial["qf"][0])
     assert not torch.equal(agent.qf_target.fc1.weight, initial["qf_target"][0])
     assert agent.log_alpha.item() != initial["log_alpha"][0].item()
@@ -120,7 +121,7 @@ def test_reset_restores_initial_parameters_and_optimizer_state():
     for name, params in agent.param_groups().items():
         for p, p0 in zip(params, initial[name]):
             assert torch.equal(p, p0), name
-    for optimizer in agent.optimizers():
+    for optimizer in (agent.q_optimizer, agent.actor_optimizer, agent.alpha_optimizer):
         assert optimizer.state, "the optimizers had state before the reset"
         for state in optimizer.state.values():
             for value in state.values():
@@ -128,14 +129,14 @@ def test_reset_restores_initial_parameters_and_optimizer_state():
     for k, v in buffer_before.items():
         assert torch.equal(getattr(rb, k)[: rb.size], v)
     # after a reset the agent learns exactly as a freshly built one would
-    fresh = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
+    fresh = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), resolved_args(sac_rr, args, 2), torch.device("cpu"))
     for name, params in fresh.param_groups().items():
         for p, p0 in zip(params, initial[name]):
             p.data.copy_(p0)
     torch.manual_seed(2)
-    agent.update(rb)
+    agent.update(rb, with_actor=True)
     torch.manual_seed(2)
-    fresh.update(rb)  # the same minibatch and noise
+    fresh.update(rb, with_actor=True)  # the same minibatch and noise
     for a, b in zip(agent.param_groups()["qf"], fresh.param_groups()["qf"]):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
 
@@ -326,30 +327,33 @@ def test_one_bar_for_the_run_and_sps_from_the_first_learning_step(tmp_path, monk
     monkeypatch.setattr(sys, "stdout", Terminal())
     clock = [100.0]
     monkeypatch.setattr(sac_rr.time, "time", lambda: clock[0])
-    log = sac_rr.RunLog(tiny_args(total_timesteps=2000, progress_bar=True), str(tmp_path), {}, resumed_at=None)
-    bar = log.progress
-    assert not bar.disable and not log.lines
-    for _ in range(1000):  # the warm-up, within a second
-        log.progress.update()
-    clock[0] += 1.0
-    for step in range(1001, 1011):  # ten learning steps of 2 s each
-        log.start_clock(step)
-        clock[0] += 2.0
-        log.progress.update()
-    assert log.sps(1010) == 0.5 and log.progress is bar and bar.n == 1010
-    log.close()
+    with sac_rr.Run(tiny_args(total_timesteps=2000, progress_bar=True), str(tmp_path)) as run:
+        progress = run.restore(sac_rr.Progress())
+        bar = run.bar
+        assert not bar.disable and not run.lines
+        for step in range(1, 1001):  # the warm-up, within a second
+            progress.global_step = step
+            run.end_step(episode_done=False)
+        clock[0] += 1.0
+        for step in range(1001, 1011):  # ten learning steps of 2 s each
+            progress.global_step = step
+            run.after_updates({"losses/qf_loss": torch.zeros(())})
+            clock[0] += 2.0
+            run.end_step(episode_done=False)
+        assert run.sps(1010) == 0.5 and run.bar is bar and bar.n == 1010
+        run.stop = signal.SIGINT  # leave without the final checkpoint
 
 
 def test_episode_lines_are_rate_limited_without_a_terminal(tmp_path, capsys, monkeypatch):
     clock = [100.0]
     monkeypatch.setattr(sac_rr.time, "time", lambda: clock[0])
-    log = sac_rr.RunLog(tiny_args(), str(tmp_path), {}, resumed_at=None)
-    for step in (10, 20, 30):  # three short episodes within one second: one line
-        clock[0] += 0.3
-        log.episode(1.0, 10, step)
-    clock[0] += sac_rr.PRINT_INTERVAL_S
-    log.episode(2.0, 10, 40)
-    log.writer.close()
+    with sac_rr.Run(tiny_args(), str(tmp_path)) as run:
+        for step in (10, 20, 30):  # three short episodes within one second: one line
+            clock[0] += 0.3
+            run.log({"charts/episodic_return": 1.0, "charts/episodic_length": 10}, step)
+        clock[0] += sac_rr.PRINT_INTERVAL_S
+        run.log({"charts/episodic_return": 2.0, "charts/episodic_length": 10}, 40)
+        run.stop = signal.SIGINT  # leave without the final checkpoint
     lines = capsys.readouterr().out.splitlines()
     assert lines == [f"run directory: {tmp_path}", "global_step=10, episodic_return=1.0",
                      "global_step=40, episodic_return=2.0"]
@@ -359,15 +363,15 @@ def test_qf_loss_is_the_mean_over_critics_and_each_is_logged():
     """losses/qf_loss means the same in every script and in CleanRL: the mean of the critics' MSEs
     (the sum is what is minimised); qf1_loss / qf2_loss are each critic's own."""
     torch.manual_seed(0)
-    agent = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), tiny_args(), torch.device("cpu"))
+    agent = sac_rr.SAC(4, 2, -np.ones(2), np.ones(2), resolved_args(sac_rr, tiny_args(), 2), torch.device("cpu"))
     data = filled_buffer().sample(32)
     target = agent.critic_target(data, noise=torch.zeros(32, 2))
     q_values = agent.qf(data["obs"], data["actions"]).detach()
-    stats = agent.logged(agent.update_critic(data, noise=torch.zeros(32, 2)))
-    for i, key in enumerate(["qf1_loss", "qf2_loss"]):
+    stats = agent.update_critic(data, noise=torch.zeros(32, 2))
+    for i, key in enumerate(["losses/qf1_loss", "losses/qf2_loss"]):
         torch.testing.assert_close(stats[key], (q_values[i] - target).pow(2).mean())
-        torch.testing.assert_close(stats[f"qf{i + 1}_values"], q_values[i].mean())
-    torch.testing.assert_close(stats["qf_loss"], (stats["qf1_loss"] + stats["qf2_loss"]) / 2)
+        torch.testing.assert_close(stats[f"losses/qf{i + 1}_values"], q_values[i].mean())
+    torch.testing.assert_close(stats["losses/qf_loss"], (stats["losses/qf1_loss"] + stats["losses/qf2_loss"]) / 2)
 
 
 def test_one_precision_for_matmuls_and_convolutions(tmp_path):

@@ -157,8 +157,8 @@ def test_capacity_grows_instead_of_being_allocated_up_front():
 # Algorithm 2's pieces
 # ------------------------------------------------------------------------------------------
 def make_agent(**overrides):
-    args = tiny_args(**overrides)
-    return px.VisualScaleAC((9, 84, 84), 2, args, torch.device("cpu"), px.task_defaults(args)), args
+    args = px.task_defaults(tiny_args(**overrides))
+    return px.VisualScaleAC((9, 84, 84), 2, args, torch.device("cpu")), args
 
 
 def snapshot(module):
@@ -168,27 +168,26 @@ def snapshot(module):
 def one_update(agent, args):
     rb = px.FrameReplayBuffer(100, (3, 84, 84), 2, 3, 3, 0.99, "cpu")
     fill_with_episodes(rb, np.random.default_rng(0), 3, lengths=(8, 10))
-    step = px.make_update_step(agent, rb, args, with_actor=True)
-    step()
+    px.make_update_step(agent, rb, args)(True)
     return rb
 
 
 def test_shrink_perturb_on_encoder_actor_and_critic():
     torch.manual_seed(0)
-    agent, args = make_agent(shrink_perturb_alpha=0.8)
+    agent, args = make_agent(shrink_perturb_alpha=0.8, shrink_perturb_networks="encoder+critic+actor")
     one_update(agent, args)
     before = {name: snapshot(m) for name, m in agent.networks().items()}
     target_before = snapshot(agent.critic_target)
-    agent.shrink_perturb("encoder+critic+actor")
+    agent.shrink_perturb()
     for name, module in agent.networks().items():
         for p, b, p0 in zip(module.parameters(), before[name], agent.initial_params[name]):
             torch.testing.assert_close(p, 0.8 * b + 0.2 * p0, rtol=1e-6, atol=1e-7)
     for p, b, p0 in zip(agent.critic_target.parameters(), target_before, agent.initial_params["critic"]):
         torch.testing.assert_close(p, 0.8 * b + 0.2 * p0, rtol=1e-6, atol=1e-7)
     # alpha = 0 on the encoder alone restores it and leaves the others
-    agent.args.shrink_perturb_alpha = 0.0
+    agent.args.shrink_perturb_alpha, agent.args.shrink_perturb_networks = 0.0, "encoder"
     actor_before = snapshot(agent.actor)
-    agent.shrink_perturb("encoder")
+    agent.shrink_perturb()
     assert all(torch.equal(p, p0) for p, p0 in zip(agent.encoder.parameters(), agent.initial_params["encoder"]))
     assert all(torch.equal(p, b) for p, b in zip(agent.actor.parameters(), actor_before))
 
@@ -358,17 +357,17 @@ def test_pixel_shrink_perturb_options_for_targets_and_optimizer(targets, optimiz
     torch.manual_seed(0)
     args = tiny_args(shrink_perturb_targets=targets, shrink_perturb_optimizer=optimizer, shrink_perturb_alpha=0.6,
                      num_critics=3, batch_size=8, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
-    step = px.make_update_step(agent, rb, args, with_actor=True)
+    update = px.make_update_step(agent, rb, args)
     for _ in range(3):
-        step()
+        update(True)
     networks = {**agent.networks(), "critic_target": agent.critic_target}
     before = {name: [p.detach().clone() for p in net.parameters()] for name, net in networks.items()}
     moments = {name: [v.clone() for state in opt.state.values() for v in state.values() if torch.is_tensor(v)]
                for name, opt in agent.optimizers().items()}
     assert all(any(v.abs().sum() > 0 for v in vs) for vs in moments.values())  # the updates made moments
-    agent.shrink_perturb("encoder+critic+actor")
+    agent.shrink_perturb()
     for name, net in networks.items():
         initial = agent.initial_params["critic" if name == "critic_target" else name]
         expected = before[name] if name == "critic_target" and targets == "keep" else [
@@ -388,14 +387,14 @@ def test_pixel_policy_update_interval_follows_line_14(monkeypatch, tmp_path, ren
     critic update of each agent step, in that order."""
     calls, real = [], px.make_update_step
 
-    def counted(agent, rb, args, with_actor=True):
-        step = real(agent, rb, args, with_actor)
+    def counted(agent, rb, args):
+        update = real(agent, rb, args)
 
-        def run():
+        def counted_update(with_actor):
             calls.append(with_actor)
-            return step()
+            return update(with_actor)
 
-        return run
+        return counted_update
 
     monkeypatch.setattr(px, "make_update_step", counted)
     out = trained(px, tiny_args(total_timesteps=44, learning_starts=40, replay_ratio=5.0, policy_update_interval=2),
@@ -414,7 +413,7 @@ def test_adaptive_rr_fau_is_the_share_of_active_q_head_units_on_the_minibatch(mo
 
     torch.manual_seed(0)
     args = tiny_args(adaptive_rr=True, num_critics=3, batch_size=16, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
     with torch.no_grad():
         agent.critic.fc1.bias[:, :, :5] -= 30.0  # some units off, so the share is not trivially 1/2
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
@@ -422,7 +421,7 @@ def test_adaptive_rr_fau_is_the_share_of_active_q_head_units_on_the_minibatch(mo
     monkeypatch.setattr(px.FrameReplayBuffer, "sample", lambda self, b, gen=None: batch)
     monkeypatch.setattr(px, "random_shift", lambda images, pad=4, shifts=None: images.float())
     before = copy.deepcopy(agent)
-    px.make_update_step(agent, rb, args, with_actor=False)()
+    px.make_update_step(agent, rb, args)(False)
     with torch.no_grad():
         features = before.critic.trunk(before.encoder(batch["obs"].float()).flatten(1))
         x = torch.cat([features, batch["actions"]], dim=-1)
@@ -465,7 +464,7 @@ def test_logged_dormant_ratios_are_those_of_encoder_critic_and_actor_on_obs():
 
     torch.manual_seed(0)
     args = tiny_args(num_critics=3, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"), px.task_defaults(args))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
     with torch.no_grad():
         agent.encoder.convs[1].bias[:4] = -50.0
         agent.critic.fc1.bias[:, :, :5] = -50.0

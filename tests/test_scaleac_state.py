@@ -1,3 +1,4 @@
+import dataclasses
 import subprocess
 import sys
 
@@ -8,7 +9,7 @@ import torch.nn as nn
 
 import sac_rr
 import scaleac_state as sa
-from conftest import assert_console_lines, read_scalars, trained
+from conftest import assert_console_lines, read_scalars, resolved_args, trained
 
 
 def tiny_args(**overrides):
@@ -20,7 +21,8 @@ def tiny_args(**overrides):
 
 def make_agent(args=None, obs_dim=5, act_dim=2):
     args = args or tiny_args()
-    return sa.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"), -float(act_dim))
+    args = dataclasses.replace(resolved_args(sa, args, act_dim), target_entropy=-float(act_dim))
+    return sa.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
 
 
 def random_batch(batch_size=32, obs_dim=5, act_dim=2):
@@ -55,10 +57,10 @@ def train_a_little(agent, steps=5):
 @pytest.mark.parametrize("alpha", [1.0, 0.0, 0.8])
 def test_shrink_perturb_matches_eq_6_7(alpha):
     torch.manual_seed(0)
-    agent = make_agent(tiny_args(shrink_perturb_alpha=alpha))
+    agent = make_agent(tiny_args(shrink_perturb_alpha=alpha, shrink_perturb_networks="critic+actor"))
     train_a_little(agent)
     before = {"actor": snapshot(agent.actor), "qf": snapshot(agent.qf), "qf_target": snapshot(agent.qf_target)}
-    agent.shrink_perturb("critic+actor")
+    agent.shrink_perturb()
     for name, module, initial in [("actor", agent.actor, agent.initial_params["actor"]),
                                   ("qf", agent.qf, agent.initial_params["qf"]),
                                   ("qf_target", agent.qf_target, agent.initial_params["qf"])]:
@@ -74,22 +76,23 @@ def test_shrink_perturb_matches_eq_6_7(alpha):
 
 def test_shrink_perturb_moves_only_the_chosen_networks():
     torch.manual_seed(0)
-    agent = make_agent(tiny_args(shrink_perturb_targets="keep"))
+    agent = make_agent(tiny_args(shrink_perturb_targets="keep", shrink_perturb_networks="critic"))
     train_a_little(agent)
     actor_before, qf_before, target_before = snapshot(agent.actor), snapshot(agent.qf), snapshot(agent.qf_target)
     adam_before = [v.clone() for s in agent.q_optimizer.state.values() for v in s.values()]
-    agent.shrink_perturb("critic")
+    agent.shrink_perturb()
     assert all(torch.equal(a, b) for a, b in zip(agent.actor.parameters(), actor_before))
     assert all(torch.equal(a, b) for a, b in zip(agent.qf_target.parameters(), target_before))
     assert not any(torch.equal(a, b) for a, b in zip(agent.qf.parameters(), qf_before))
     assert all(torch.equal(a, b) for a, b in zip([v for s in agent.q_optimizer.state.values() for v in s.values()],
                                                   adam_before)), "Adam moments kept by default"
-    agent.shrink_perturb("actor")
+    agent.args = dataclasses.replace(agent.args, shrink_perturb_networks="actor")
+    agent.shrink_perturb()
     assert not any(torch.equal(a, b) for a, b in zip(agent.actor.parameters(), actor_before))
 
-    agent = make_agent(tiny_args(shrink_perturb_optimizer="reset"))
+    agent = make_agent(tiny_args(shrink_perturb_optimizer="reset", shrink_perturb_networks="critic"))
     train_a_little(agent)
-    agent.shrink_perturb("critic")
+    agent.shrink_perturb()
     assert all(torch.count_nonzero(v) == 0 for s in agent.q_optimizer.state.values() for v in s.values())
     assert any(torch.count_nonzero(v) > 0 for s in agent.actor_optimizer.state.values() for v in s.values())
 
@@ -111,16 +114,15 @@ def test_shrink_perturb_fires_at_multiples_of_the_interval():
 
 
 def test_suite_defaults_follow_appendix_c():
+    resolved = ("learning_starts", "policy_update_interval", "shrink_perturb_networks", "network_style")
     mujoco = sa.suite_defaults(tiny_args(env_id="Hopper-v5"))
-    assert mujoco == {"suite": "mujoco", "learning_starts": 200, "policy_update_interval": 20,
-                      "shrink_perturb_networks": "critic", "network_style": "redq"}
+    assert [getattr(mujoco, name) for name in resolved] == [200, 20, "critic", "redq"]
     assert sa.resolve_target_entropy(tiny_args(env_id="Hopper-v5"), act_dim=3) == -1.0
     dmc = sa.suite_defaults(tiny_args(env_id="dog-run"))
-    assert dmc == {"suite": "dmc", "learning_starts": 200, "policy_update_interval": 1,
-                   "shrink_perturb_networks": "critic+actor", "network_style": "sr-sac"}
+    assert [getattr(dmc, name) for name in resolved] == [200, 1, "critic+actor", "sr-sac"]
     assert sa.resolve_target_entropy(tiny_args(env_id="dog-run"), act_dim=38) == -19.0
     override = tiny_args(env_id="dog-run", policy_update_interval=5, shrink_perturb_networks="critic", target_entropy=-2.5)
-    assert (sa.suite_defaults(override)["policy_update_interval"], sa.suite_defaults(override)["shrink_perturb_networks"],
+    assert (sa.suite_defaults(override).policy_update_interval, sa.suite_defaults(override).shrink_perturb_networks,
             sa.resolve_target_entropy(override, act_dim=38)) == (5, "critic", -2.5)
 
 
@@ -263,9 +265,11 @@ def test_logged_dormant_ratios_are_those_of_the_online_critics_and_the_actor_on_
     measuring the targets, scoring next_obs or swapping actor and critic would give other values."""
     torch.manual_seed(0)
     if module is sa:
-        agent = module.ScaleAC(6, 2, -np.ones(2), np.ones(2), tiny_args(num_critics=3), torch.device("cpu"), -1.0)
+        agent = module.ScaleAC(6, 2, -np.ones(2), np.ones(2), resolved_args(sa, tiny_args(num_critics=3), 2),
+                               torch.device("cpu"))
     else:
-        agent = module.SAC(6, 2, -np.ones(2), np.ones(2), sac_rr.Args(hidden_dim=32), torch.device("cpu"))
+        agent = module.SAC(6, 2, -np.ones(2), np.ones(2), resolved_args(sac_rr, sac_rr.Args(hidden_dim=32), 2),
+                           torch.device("cpu"))
     with torch.no_grad():
         agent.qf.fc1.bias[:, :, :8] = -50.0  # online critics: 8 of 32 first-layer neurons silent
         agent.qf_target.fc2.bias[:, :, :16] = -50.0  # target critics: half the second layer

@@ -2,6 +2,7 @@
 import json
 import os
 import shlex
+import signal
 import shutil
 import subprocess
 import sys
@@ -33,7 +34,7 @@ def run_sweep(*argv):
 def test_dry_run_prints_every_command_of_the_grid(tmp_path):
     result = run_sweep("--methods", "scaleac", "redq", "scaleac-no-ras", "--env-ids", "Hopper-v5", "dog-run",
                        "--replay-ratios", "8", "32", "--seeds", "1", "2", "--variant", "a=--shrink-perturb-alpha 0.6",
-                       "--variant", "b=--shrink-perturb-alpha 0.8", "--flags", "--total-timesteps 12000",
+                       "--variant", "b=--shrink-perturb-alpha 0.7", "--flags", "--total-timesteps 12000",
                        "--out", str(tmp_path), "--dry-run")
     assert result.returncode == 0, result.stderr
     commands = [line for line in result.stdout.splitlines() if not line.startswith("#")]
@@ -47,12 +48,50 @@ def test_dry_run_prints_every_command_of_the_grid(tmp_path):
         assert argv[argv.index("--env-id") + 1] == env_id and f"rr{argv[argv.index('--replay-ratio') + 1]}" == ratio
         assert argv[argv.index("--num-threads") + 1] == "1"  # one torch thread per run on this machine
         assert argv[argv.index("--total-timesteps") + 1] == "12000"
-        assert argv[argv.index("--shrink-perturb-alpha") + 1] == {"a": "0.6", "b": "0.8"}[variant]
+        assert argv[argv.index("--shrink-perturb-alpha") + 1] == {"a": "0.6", "b": "0.7"}[variant]
         script = os.path.basename(argv[1])
         assert script == sweep.METHODS[method][0]
         for flag in sweep.METHODS[method][1]:
             assert flag in argv  # each baseline exactly as the presets give it
     assert len(names) == len(commands)
+
+
+def test_a_variant_with_the_default_flags_is_the_run_without_it():
+    """Appendix F's alpha0.8, T_R2000 and z0.8-1.2 are ScaleAC's defaults: each such point is the plain
+    scaleac run of Figures 2 / 4 (one run directory, one command), labelled as its variant in its grid."""
+    grid = {"methods": ["scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [64], "seeds": [1],
+            "variants": {"alpha0.5": "--shrink-perturb-alpha 0.5", "alpha0.8": "--shrink-perturb-alpha 0.8"}}
+    changed, default = sweep.expand_grid(grid)
+    plain, = sweep.expand_grid({k: v for k, v in grid.items() if k != "variants"})
+    assert changed.name == "scaleac__Hopper-v5__rr64__s1__alpha0.5" and changed.label == "alpha0.5"
+    assert default.name == plain.name == "scaleac__Hopper-v5__rr64__s1" and default.label == "alpha0.8"
+    assert default.argv(1) == plain.argv(1)
+    shared = {}
+    for name in ("paper_fig2.json", "paper_fig4.json", "paper_appF_alpha.json", "paper_appF_reset_interval.json",
+                 "paper_appF_amplitude.json"):
+        for point in sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", name)))):
+            shared.setdefault(point.name, []).append((name, point.label))
+    for variant, grid_name in [("alpha0.8", "paper_appF_alpha.json"), ("T_R2000", "paper_appF_reset_interval.json"),
+                               ("z0.8-1.2", "paper_appF_amplitude.json")]:
+        runs = [name for name, grids in shared.items() if (grid_name, variant) in grids]
+        assert len(runs) == 18  # 3 tasks x 6 seeds, each also a run of Figure 2 (Hopper) or 4 (dog-*)
+        assert all(grids[0][0] in ("paper_fig2.json", "paper_fig4.json") for name in runs for grids in [shared[name]])
+
+
+def test_a_run_directory_made_with_other_flags_is_refused_not_skipped(tmp_path):
+    """A shrunk trial under the same --out leaves a run of the same name: the grid's dry run (and its
+    run) names the flags that differ instead of taking it as finished."""
+    point, = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1],
+                                "flags": "--total-timesteps 12000"})
+    run_dir = tmp_path / "runs" / point.name
+    run_dir.mkdir(parents=True)
+    recorded = {**sweep.configuration(point), "num_threads": 1, "progress_bar": False, "resume": None}
+    (run_dir / "config.json").write_text(json.dumps({"flags": recorded}))
+    argv = ["--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1", "--out",
+            str(tmp_path), "--dry-run"]
+    assert sweep.main([*argv, "--flags=--total-timesteps 12000"]) == 0  # the same flags: its run
+    with pytest.raises(SystemExit, match=r"--total-timesteps 12000 \(the grid: 300000\)"):
+        sweep.main([*argv, "--flags=--total-timesteps 300000"])
 
 
 def test_bad_grid_is_refused_in_one_line(tmp_path):
@@ -174,13 +213,15 @@ def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypa
     monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
     argv = ["--methods", "scaleac", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "64", "--seeds", "1", "2",
             "--executor", "slurm", "--partition", "gpu", "--gpus", "1", "--cpus", "4", "--mem-gb", "32",
-            "--time-min", "600", "--parallel", "3", "--out", str(tmp_path / "out")]
+            "--time-min", "600", "--parallel", "3", "--account", "rl-lab", "--qos", "high", "--constraint", "h100",
+            "--out", str(tmp_path / "out")]
     args, _ = sweep.parse_args(argv)
     assert args.threads == 4  # one torch thread per allotted CPU
     assert sweep.main(argv) == 0
     text = (tmp_path / "submitted.sh").read_text()
     for line in ["#SBATCH --array=0-3%3", "#SBATCH --cpus-per-task=4", "#SBATCH --gpus-per-node=1",
-                 "#SBATCH --mem=32GB", "#SBATCH --time=600", "#SBATCH --partition=gpu",
+                 "#SBATCH --mem=32GB", "#SBATCH --time=600", "#SBATCH --partition=gpu", "#SBATCH --account=rl-lab",
+                 "#SBATCH --qos=high", "#SBATCH --constraint=h100",
                  f"#SBATCH --signal=USR2@{sweep.CHECKPOINT_WAIT_S}"]:  # time for a pixel run's big checkpoint
         assert line in text, line
     assert "submitit.core._submit" in text  # each array task unpickles and runs one RunJob
@@ -422,10 +463,14 @@ def test_the_paper_grids_can_share_one_sweep_folder():
     commands = {}
     for name in PAPER_GRIDS:
         for point in sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", name)))):
-            argv = (point.script, tuple(point.argv(0)))
+            argv = (point.script, sweep.configuration(point))
             assert commands.setdefault(point.name, argv) == argv, f"{point.name} differs in {name}"
-    assert len(commands) < sum(len(sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", n)))))
-                               for n in PAPER_GRIDS)  # some runs are shared
+    points = sum(len(sweep.expand_grid(json.load(open(os.path.join(ROOT, "benchmark", "sweeps", n)))))
+                 for n in PAPER_GRIDS)
+    assert len(commands) < points  # some runs are shared: the README's counts are these
+    readme = " ".join(open(os.path.join(ROOT, "README.md")).read().split())
+    assert f"the grids share {points - len(commands)} runs" in readme
+    assert f"the {points:,} grid points are {len(commands):,} runs" in readme
 
 
 def test_command_line_flags_are_added_after_a_grids_own(tmp_path):
@@ -573,13 +618,49 @@ def test_a_benchmark_run_writes_rates_the_cost_reads(tmp_path, monkeypatch):
     assert cost["updates"] == 1000 * 64 + 2000 and written["device"] in sweep.cost_sentence(cost)
 
 
-def test_a_run_stopped_by_a_signal_is_not_a_failed_job(tmp_path, monkeypatch):
-    """Pre-emption or scancel SIGTERMs the script too: it checkpoints and exits 128 + 15; the job
-    reports it stopped (a requeue or the next sweep resumes it) instead of failing."""
+def test_a_failed_local_run_is_named_with_the_end_of_its_log(tmp_path):
+    """The script's own error reaches the sweep's output with the run's name, not only a log path."""
+    result = run_sweep("--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1",
+                       f"--flags={TINY} --q-lr -1", "--out", str(tmp_path), "--parallel", "1")
+    assert result.returncode == 1
+    failed = result.stdout.split("FAILED ", 1)[1]
+    assert failed.startswith("sac__Hopper-v5__rr1__s1: sac_rr.py exited with 1")
+    assert "error: --q-lr must be > 0 (got -1.0)" in failed  # the script's message, from the end of its log
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGUSR2])
+def test_a_run_stopped_by_a_signal_is_not_a_failed_job(tmp_path, monkeypatch, stop):
+    """Pre-emption or scancel SIGTERMs the script too, and Slurm's time-limit warning (SIGUSR2) reaches
+    it directly: it checkpoints and exits 128 + the signal; the job reports it stopped (a requeue or the
+    next sweep resumes it) instead of failing."""
     point, = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1]})
-    monkeypatch.setattr(sweep, "command", lambda *a: [sys.executable, "-c", "import sys; sys.exit(143)"])
+    exit_code = 128 + int(stop)
+    monkeypatch.setattr(sweep, "command", lambda *a: [sys.executable, "-c", f"import sys; sys.exit({exit_code})"])
     stopped = sweep.RunJob(point, str(tmp_path), 1)()
-    assert stopped.endswith("stopped by signal 15; a requeue or the next sweep resumes it")
+    assert stopped.endswith(f"stopped by signal {int(stop)}; a requeue or the next sweep resumes it")
     monkeypatch.setattr(sweep, "command", lambda *a: [sys.executable, "-c", "import sys; sys.exit(3)"])
     with pytest.raises(RuntimeError, match="exited with 3"):
         sweep.RunJob(point, str(tmp_path), 1)()
+
+
+def test_a_table_on_the_frame_axis_heads_its_column_frames():
+    """Figure 7's grid plots against frames: its table's column says so (its values are frame counts)."""
+    plotted = {("eval/episodic_return_by_frame", "cartpole-swingup", "drqv2"):
+               (np.array([2000, 4000]), np.array([1.0, 2.0]), np.array([0.5, 1.5]), np.array([1.5, 2.5]), 3)}
+    table = plot.curves_table(plotted, "eval/episodic_return_by_frame", [4000], x_label="frames")
+    assert "| task | frames | drqv2 |" in table and "| cartpole-swingup | 4000 | 2 [1.5, 2.5] (n=3) |" in table
+    assert "| task | step |" in plot.curves_table(plotted, "eval/episodic_return_by_frame", [4000])
+
+
+def test_the_cost_says_which_rates_are_approximations():
+    """The rates file has no sac_rr row with the actor every 20th update and no pixel row at batch 512:
+    those points are priced at other rows' rates, and the cost says so."""
+    points = sweep.expand_grid({"methods": ["sac-critic-rr", "sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [8],
+                                "seeds": [1]})
+    notes = sweep.grid_cost(points)["approximations"]
+    assert notes == ["sac-critic-rr: the actor every 20 updates, priced at the rate of the actor every 1 "
+                     "(no row at its interval)"]
+    walker, = sweep.expand_grid({"methods": ["drqv2"], "env_ids": ["walker-stand"], "replay_ratios": [1],
+                                 "seeds": [1]})
+    assert sweep.grid_cost([walker])["approximations"] == [
+        "drqv2 on walker-stand: batch 512, priced at the rate of batch 256 (no row at its batch size)"]

@@ -10,6 +10,7 @@ import pytest
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
+from conftest import trained
 from test_sac_rr import tiny_args as sac_args
 from test_scaleac_pixel import tiny_args as pixel_args
 from test_scaleac_state import tiny_args as state_args

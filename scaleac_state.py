@@ -10,10 +10,12 @@
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ctypes
+import importlib.metadata
 import importlib.util
 import json
 import math
 import os
+import platform
 import random
 import signal
 import subprocess
@@ -21,6 +23,7 @@ import sys
 import time
 from contextlib import suppress
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
@@ -156,7 +159,7 @@ class Args:
     """TF32 matmuls and convolutions on CUDA (faster on Ampere and later, 10-bit mantissas); off: full FP32"""
 
     def __post_init__(self):  # Shimmy's and CleanRL's spelling of a DMC task: dm_control/hopper-hop-v0 is hopper-hop
-        if self.env_id.startswith("dm_control/") and self.env_id.endswith("-v0"):
+        if str(self.env_id).startswith("dm_control/") and self.env_id.endswith("-v0"):
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
 
 
@@ -356,13 +359,7 @@ class ReplayBuffer:
         return self.gather(uniform_indices(batch_size, self.size_tensor, generator))
 
     def gather(self, idx: torch.Tensor) -> dict:
-        return {
-            "obs": self.obs[idx],
-            "actions": self.actions[idx],
-            "rewards": self.rewards[idx],
-            "next_obs": self.next_obs[idx],
-            "terminations": self.terminations[idx],
-        }
+        return {k: getattr(self, k)[idx] for k in BUFFER_FIELDS}
 
     def state_dict(self) -> dict:
         """The filled part only, copied straight to the host (a checkpoint)."""
@@ -447,8 +444,7 @@ class ScaleAC:
     STATEFUL = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer", "alpha_optimizer")  # state_dict's
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device):
-        self.args, self.device = args, device
-        style = args.network_style
+        self.args, self.device, style = args, device, args.network_style
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, style).to(device)
         # Line 1: N critics phi_i and targets phi_bar_i <- phi_i
         self.qf = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim, style).to(device)
@@ -772,14 +768,18 @@ FLAG_RULES = [  # what each numeric flag must be
 
 
 def check_flag_rules(args, rules: list) -> None:
-    """Each rule: what its flags must be, the test, the flags (None passes: a default resolved later);
-    the choice flags too (tyro checks them on the command line, not in `Args(...)` from Python)."""
+    """Each rule: what its flags must be, the test, the flags; the choice flags too (tyro checks them on
+    the command line, not in `Args(...)` from Python). None passes only where the field is Optional (a
+    default resolved later), so `Args(total_timesteps=None)` is refused here, not deep in the run."""
+    hints = get_type_hints(type(args))
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
-               for name, kind in get_type_hints(type(args)).items() if get_origin(kind) is Literal]
-    for allowed, ok, names in choices + rules:
+               for name, kind in hints.items() if get_origin(kind) is Literal]
+    given = [(f"a value of type {getattr(kind, '__name__', kind)}", lambda v: True, [name])
+             for name, kind in hints.items()]
+    for allowed, ok, names in choices + rules + given:
         for name in names:
-            value = getattr(args, name)
-            require(value is None or ok(value), f"--{name.replace('_', '-')}", allowed, value)
+            value, optional = getattr(args, name), type(None) in get_args(hints[name])
+            require(ok(value) if value is not None else optional, f"--{name.replace('_', '-')}", allowed, value)
 
 
 class FlagError(ValueError):
@@ -824,12 +824,11 @@ CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoint
 
 
 class Run:
-    """One training run's harness, and all of it that train() uses: `args` (the flags with the suite
-    defaults resolved), `envs` (training and evaluation), `restore` (what a checkpoint holds), `log`,
-    `after_updates` and `end_step`. It is made before the agent: the flags are checked (on --resume
-    against the checkpoint's), the run directory chosen, seeds set, the environments made and the logs
-    opened. Inside its `with` block SIGTERM, SIGINT and SIGUSR2 ask the loop to stop (end_step then
-    checkpoints); leaving the block at the run's end writes the final checkpoint."""
+    """One training run's harness, all of it that train() uses: `args` (the flags with every default
+    resolved), `envs` (training, evaluation), `restore`, `log`, `after_updates` and `end_step`. Made before
+    the agent, it checks the flags (on --resume against the checkpoint's), picks the run directory, seeds,
+    makes the environments and opens the logs. In its `with` block SIGTERM, SIGINT and SIGUSR2 ask the
+    loop to stop; leaving the block at the run's end writes the final checkpoint."""
 
     def __init__(self, args: Args, run_dir: Optional[str] = None):
         self.checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
@@ -855,10 +854,8 @@ class Run:
         self.flags, self.args = args, replace(resolved, target_entropy=resolve_target_entropy(resolved, act_dim))
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
-        # the logs: TensorBoard (W&B with --track) and config.json; on a terminal a progress bar, else
-        # (Slurm, nohup, --no-progress-bar) CleanRL-style console lines
+        # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
         from torch.utils.tensorboard import SummaryWriter
-        resumed_at = self.last_save
         resolved = {"suite": "dmc" if is_dmc(self.args.env_id) else "mujoco",
                     **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
         if self.args.track:
@@ -867,16 +864,18 @@ class Run:
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
                        config={**vars(self.flags), **resolved}, name=name, id=name, resume="allow", save_code=True)
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
-        self.writer = SummaryWriter(self.dir, purge_step=None if resumed_at is None else resumed_at + 1)
-        write_config(self.dir, self.flags, resolved, resumed_at)
-        if resumed_at is None:  # the hyperparameters with the suite defaults actually used
+        self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
+        ran = {"replay_capacity": min(self.args.buffer_size, self.args.total_timesteps), **machine(self.device)}
+        write_config(self.dir, self.flags, resolved, self.last_save, ran)
+        if self.last_save is None:  # the hyperparameters with the suite defaults actually used
             table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in resolved.items()}}
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{key}|{value}|" for key, value in table.items()))
-        self.bar = tqdm(initial=resumed_at or 0, total=self.args.total_timesteps, unit="step", dynamic_ncols=True,
+        self.bar = tqdm(initial=self.last_save or 0, total=self.args.total_timesteps, unit="step", dynamic_ncols=True,
                         file=sys.stdout, disable=None if self.args.progress_bar else True)  # None: on a terminal only
         self.lines, self.started = bool(self.bar.disable), time.time()
-        self.say(f"run directory: {self.dir}" + (f" (resumed at global_step={resumed_at})" if resumed_at else ""), True)
+        resumed = f" (resumed at global_step={self.last_save})" if self.last_save else ""
+        self.say(f"run directory: {self.dir}{resumed}", True)
 
     def __enter__(self) -> "Run":
         self.previous_handlers = {sig: signal.signal(sig, self.note_stop) for sig in STOP_SIGNALS}
@@ -907,9 +906,8 @@ class Run:
                 env.close()
 
     def restore(self, progress, **state):
-        """Registers the loop's counters and what else a checkpoint holds (objects with state_dict(), torch
-        generators; `agent` is what the non-finite guard checks). On --resume it loads them, the global
-        generators and the training env's as the checkpoint left them. Returns the counters."""
+        """Registers the loop's counters and what a checkpoint holds (state_dict() objects, torch generators;
+        `agent` for the non-finite guard); on --resume loads them and every generator. Returns the counters."""
         self.progress, self.state = progress, state
         if not self.checkpoint:
             return progress
@@ -951,10 +949,9 @@ class Run:
                 wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
 
     def after_updates(self, stats: dict) -> None:
-        """After an env step's updates. A non-finite loss stops the run (one host sync per env step; a
-        non-finite parameter makes every later loss so). The first learning step in this process starts
-        the SPS clock, since the warm-up's random steps are a thousand times faster. Every --log-interval
-        env steps the losses are logged with SPS and the update counts."""
+        """After an env step's updates: a non-finite loss stops the run (one host sync per env step), the
+        first learning step starts the SPS clock (the warm-up's random steps are a thousand times faster),
+        and every --log-interval env steps the losses are logged with SPS and the update counts."""
         progress, step = self.progress, self.progress.global_step
         self.sps_origin = self.sps_origin or (time.time(), step - 1)
         if not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
@@ -969,9 +966,8 @@ class Run:
                       "charts/actor_updates": progress.actor_updates}, step)
 
     def end_step(self, episode_done: bool) -> int:
-        """The end of an env step. The bar moves on, and a checkpoint is written when a stop signal came or
-        one is due: every --checkpoint-interval env steps, at the first episode end past each multiple, so
-        that no env state is pending. Returns the stop signal, or 0 to go on."""
+        """The end of an env step: the bar moves on, and a checkpoint is written on a stop signal or when due
+        (at the first episode end past each --checkpoint-interval multiple). Returns the signal, or 0."""
         self.bar.update()
         step, interval = self.progress.global_step, self.args.checkpoint_interval
         due = bool(interval) and episode_done and step // interval > (self.last_save or 0) // interval
@@ -980,8 +976,7 @@ class Run:
         return self.stop
 
     def save(self) -> None:
-        """The checkpoint: all a resume needs to go on from this step. It is never written over the last
-        good one with a non-finite agent, and the logs up to this step reach the disk before it."""
+        """The checkpoint: all a resume needs from this step, the logs flushed first; never a non-finite agent."""
         step, env = self.progress.global_step, self.envs[0]
         saved = {name: value.state_dict() for name, value in self.state.items() if hasattr(value, "state_dict")}
         if bad := non_finite(saved["agent"]):
@@ -1016,8 +1011,7 @@ class Run:
 
 
 def new_run_dir(args: Args) -> str:
-    """runs/{--run-name}, or CleanRL's runs/{env_id}__{exp_name}__{seed}__{unix time}. A second run started
-    in the same second gets a suffix, so that two runs never share a directory."""
+    """runs/{--run-name}, or CleanRL's runs/{env_id}__{exp_name}__{seed}__{unix time} (_2, ... in one second)."""
     base = os.path.join("runs", args.run_name or f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}")
     run_dir, suffix = base, 1
     while not args.run_name and os.path.exists(run_dir):
@@ -1050,21 +1044,28 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
     torch.utils.deterministic.fill_uninitialized_memory = False
 
 
-def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int]) -> None:
-    """`config.json` in the run directory: every flag, the suite defaults resolved from them, torch's
-    version and the commit; a resume adds the flags that changed (with their old values) to `resumes`."""
+def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int], ran: dict) -> None:
+    """`config.json`: every flag, the defaults resolved from them, torch's version, the commit and `ran` (the
+    machine, the replay capacity); each resume adds the flags it changed (old and new) and its own `ran`."""
     path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
-              "commit": git_commit(), "resumes": []}
+              "commit": git_commit(), **ran, "resumes": []}
     if resumed_at is not None and os.path.exists(path):
         with open(path) as f:
             before = json.load(f)
         changed = {k: [before["flags"].get(k), v] for k, v in vars(args).items() if before["flags"].get(k) != v}
         config["resumes"] = before["resumes"] + [{"global_step": resumed_at, "changed": changed,
-                                                  "torch": config["torch"], "commit": config["commit"]}]
+                                                  "torch": config["torch"], "commit": config["commit"], **ran}]
     with open(f"{path}.tmp", "w") as f:
         json.dump(config, f, indent=1)
     os.replace(f"{path}.tmp", path)
+
+
+def machine(device: torch.device) -> dict:
+    """Where a run ran: the device used (--cuda without CUDA runs on the CPU), threads, versions beside torch's."""
+    packages = {name: importlib.metadata.version(name) for name in ("numpy", "gymnasium", "mujoco", "dm_control")}
+    return {"device": f"cuda ({torch.cuda.get_device_name(device)})" if device.type == "cuda" else "cpu",
+            "torch_threads": torch.get_num_threads(), "python": platform.python_version(), **packages}
 
 
 def git_commit() -> Optional[str]:
@@ -1110,9 +1111,8 @@ def non_finite(state: dict) -> list:
     def finite(value) -> bool:
         if torch.is_tensor(value):
             return not value.is_floating_point() or bool(torch.isfinite(value).all())
-        if isinstance(value, dict):
-            return all(finite(v) for v in value.values())
-        return all(finite(v) for v in value) if isinstance(value, (list, tuple)) else True
+        values = value.values() if isinstance(value, dict) else value if isinstance(value, (list, tuple)) else ()
+        return all(finite(v) for v in values)
     return [name for name, value in state.items() if not finite(value)]
 
 
@@ -1175,9 +1175,7 @@ def make_update_step(agent, rb: ReplayBuffer, args: Args):
     arguments, so that it can be compiled or captured as a CUDA graph whole; plain without the flags."""
     steps = {}
     for with_actor in (False, True):
-        def update_step(with_actor=with_actor) -> dict:
-            return agent.update(rb, with_actor)
-
+        update_step = partial(agent.update, rb, with_actor)
         update_step = torch.compile(update_step) if args.compile else update_step
         steps[with_actor] = CudaGraphed(update_step) if args.cudagraphs else update_step
 
@@ -1190,9 +1188,8 @@ def make_update_step(agent, rb: ReplayBuffer, args: Args):
 
 class CudaGraphed:
     """`fn` eagerly for its first `warmup` calls (on a side stream, as capture requires), then recorded
-    once as a CUDA graph and replayed: one launch per update, no host sync inside. Every call is an
-    update. The graph reads fixed tensors (replay storage, parameters, optimizer state) that later
-    code changes in place only."""
+    once as a CUDA graph and replayed: one launch per update, no host sync inside. The graph reads fixed
+    tensors (replay storage, parameters, optimizer state) that later code changes in place only."""
 
     def __init__(self, fn, warmup: int = 3):
         self.fn, self.warmup, self.calls, self.graph, self.out = fn, warmup, 0, None, None

@@ -449,7 +449,9 @@ class RunJob(Checkpointable):
         if returncode in STOPPED_EXITS:  # pre-empted, timed out or cancelled: it checkpointed its step
             return f"{self.point.name}: stopped by signal {returncode - 128}; a requeue or the next sweep resumes it"
         if returncode != 0:
-            raise RuntimeError(f"{self.point.name}: {os.path.basename(cmd[1])} exited with {returncode}")
+            failure = failure_line(self.point, cmd[1], returncode)
+            print(failure, file=sys.stderr, flush=True)  # ends the script's part of the job's log (log_tail)
+            raise RuntimeError(failure)
         export_scalars(run_dir)
         write_run_info(run_dir, self.point, cmd, 0.0, True, commit)  # scalars.csv now exists
         return f"{self.point.name}: done"
@@ -504,23 +506,28 @@ def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
                 running.remove((job, handle))
                 try:
                     print(handle.result(), flush=True)
-                except Exception as error:  # the job's own error, the end of its log, and where the log is
+                except Exception:  # the job's error: the end of the script's output, and where the log is
                     failed.append(job.point.name)
-                    message = str(error).strip().splitlines()[-1].removeprefix(f"{job.point.name}: ")
-                    print(f"FAILED {job.point.name}: {message} "
-                          f"(log: {handle.paths.stderr}); its last lines:", flush=True)
-                    print(log_tail(handle.paths.stderr), flush=True)
+                    print(f"FAILED {job.point.name} (log: {handle.paths.stderr}); the end of its output:", flush=True)
+                    print(log_tail(handle.paths.stderr, until=failure_line(job.point, job.point.script)), flush=True)
     return failed
 
 
-def log_tail(path, lines: int = FAILED_LOG_LINES) -> str:
-    """The last lines of a job's log (the script's traceback or error message), indented."""
+def failure_line(point: Point, script: str, returncode: Optional[int] = None) -> str:
+    """What a failed run's job prints and raises: the run's name, its script and its exit status."""
+    return f"{point.name}: {os.path.basename(script)} exited with " + ("" if returncode is None else str(returncode))
+
+
+def log_tail(path, until: str, lines: int = FAILED_LOG_LINES) -> str:
+    """The last lines of a job's log before the line starting with `until` (the script's traceback or
+    error message, without the executor's own traceback after it), indented."""
     try:
         with open(path, errors="replace") as f:
-            tail = f.read().splitlines()[-lines:]
+            log = f.read().splitlines()
     except OSError as error:
         return f"    (no log: {error})"
-    return "\n".join("    " + line for line in tail)
+    ends = [i for i, line in enumerate(log) if line.startswith(until)]
+    return "\n".join("    " + line for line in log[:ends[-1] + 1 if ends else len(log)][-lines:])
 
 
 def parse_args(argv=None):

@@ -1,7 +1,9 @@
 """Checkpoint and resume, non-finite guards, safe loading: all three scripts."""
 import errno
+import importlib.metadata
 import json
 import os
+import platform
 import random
 import signal
 import subprocess
@@ -225,7 +227,7 @@ def test_the_measurement_generator_is_a_cpu_one(tmp_path):
     run saves no CUDA state."""
     out = trained(sac_rr, tiny_sac())
     state = torch.load(out["checkpoint_path"], weights_only=True)
-    assert state["rng"]["measure"].numel() == torch.Generator().get_state().numel() and "cuda" not in state["rng"]
+    assert state["rng"]["measure_rng"].numel() == torch.Generator().get_state().numel() and "cuda" not in state["rng"]
 
 
 def short_run(script: str):
@@ -269,6 +271,12 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=os.path.dirname(module.__file__), capture_output=True,
                           text=True).stdout.strip()
     assert config["script"] == script and config["torch"] == torch.__version__
+    # where it ran: the device used (this machine has no CUDA), torch's threads, the versions, the replay's size
+    buffer = out["buffer"]
+    ran = {"replay_capacity": buffer.max_capacity if script == "scaleac_pixel" else buffer.capacity, "device": "cpu",
+           "torch_threads": torch.get_num_threads(), "python": platform.python_version(),
+           **{name: importlib.metadata.version(name) for name in ("numpy", "gymnasium", "mujoco", "dm_control")}}
+    assert {k: config[k] for k in ran} == ran  # the replay capacity as train() built the buffer
     assert config["commit"] is None if not head else config["commit"].split("+")[0] == head
     assert config["flags"] == json.loads(json.dumps(vars(args))) and config["resumes"] == []
     # what the suite defaults changed from the flags as given, with the suite (pixels: the difficulty)
@@ -277,13 +285,15 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     assert config["resolved"].pop(extra) and config["resolved"] == {
         k: v for k, v in resolved.items() if v != config["flags"][k]} and config["resolved"]
     step = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
-    trained(module, module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
+    longer = trained(module, module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
     with open(path) as f:
         resumed = json.load(f)
+    buffer = longer["buffer"]  # a longer run's replay holds more
+    ran["replay_capacity"] = buffer.max_capacity if script == "scaleac_pixel" else buffer.capacity
     assert resumed["flags"]["total_timesteps"] == step + 10
     assert resumed["resumes"] == [{"global_step": step, "changed": {"total_timesteps": [args.total_timesteps, step + 10],
                                                                     "resume": [None, out["run_dir"]]},
-                                   "torch": torch.__version__, "commit": config["commit"]}]
+                                   "torch": torch.__version__, "commit": config["commit"], **ran}]
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa, px])
@@ -328,7 +338,7 @@ def test_a_crafted_pickle_is_not_executed(tmp_path):
 
 def test_a_save_killed_mid_write_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
     path = str(tmp_path / "checkpoint.pt")
-    sa.save_checkpoint({"script": "scaleac_state", "value": torch.arange(10)}, path)
+    sa.save_checkpoint({"script": "scaleac_state", "format": sa.CHECKPOINT_FORMAT, "value": torch.arange(10)}, path)
 
     def dies_halfway(obj, f):
         f.write(b"\x80\x02partial")
@@ -337,7 +347,8 @@ def test_a_save_killed_mid_write_leaves_the_previous_checkpoint(tmp_path, monkey
     with monkeypatch.context() as patch:
         patch.setattr(sa.torch, "save", dies_halfway)
         with pytest.raises(SystemExit):
-            sa.save_checkpoint({"script": "scaleac_state", "value": torch.zeros(10)}, path)
+            sa.save_checkpoint({"script": "scaleac_state", "format": sa.CHECKPOINT_FORMAT, "value": torch.zeros(10)},
+                               path)
     assert os.path.exists(path + ".tmp")  # the half-written file sits beside, never in place
     state = sa.load_checkpoint(path, "scaleac_state", "cpu")
     assert torch.equal(state["value"], torch.arange(10))

@@ -896,8 +896,8 @@ def test_pixel_loop_terminations_and_truncations(monkeypatch, rendering):
     monkeypatch.setattr(px.PixelDMCEnv, "terminate_every", 0, raising=False)
     original_make_env = px.make_env
 
-    def make_env(args, seed, camera_id):
-        env = original_make_env(args, seed, camera_id)
+    def make_env(args, seed):
+        env = original_make_env(args, seed)
         env.terminate_every = 12 if seed == args.seed else 0
         return env
 

@@ -72,7 +72,7 @@ def harness(kind: str) -> str:
                           "--shrink-perturb-interval", "150"]),
     ("scaleac_pixel.py", ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--batch-size", "8",
                           "--hidden-dim", "32", "--feature-dim", "16", "--num-critics", "3",
-                          "--shrink-perturb-interval", "40"]),
+                          "--shrink-perturb-interval", "40", "--action-repeat", "8"]),
 ])
 def test_the_appendix_can_be_swapped_for_the_documented_harness(tmp_path, script, flags, request):
     """The script cut at its banner plus docs/copying.md's harness runs as a script to its end and
@@ -85,7 +85,7 @@ def test_the_appendix_can_be_swapped_for_the_documented_harness(tmp_path, script
     algorithm, _ = split_at_the_banner(script)
     copied = tmp_path / f"copied_{script}"
     copied.write_text(algorithm + "\n\n" + block)
-    total = 60 if pixel else 200
+    total = 130 if pixel else 200  # cartpole: 1000 steps / repeat 8 = 125 to an episode's end
     common = ["--total-timesteps", str(total), "--eval-interval", str(total), "--eval-episodes", "1",
               "--dormant-interval", str(total // 2), "--log-interval", "10", "--batch-size", "32" if not pixel else "8",
               "--run-name", "copied"]
@@ -138,6 +138,7 @@ def test_amplitude_scaling_dormant_neurons_ensembles_and_shifts_on_plain_tensors
 
     images = torch.rand(2, 3, 84, 84)
     shifted = px.random_shift(images, pad=4, shifts=torch.tensor([[4, 4], [0, 8]]))
-    torch.testing.assert_close(shifted[0], images[0])  # offset (4, 4): the unshifted window
+    # grid_sample's bilinear weights at whole pixels are 0 and 1 up to float32 rounding (~1e-5 on [0, 1])
+    torch.testing.assert_close(shifted[0], images[0], rtol=0, atol=1e-4)  # offset (4, 4): the unshifted window
     padded = torch.nn.functional.pad(images, (4, 4, 4, 4), mode="replicate")
-    torch.testing.assert_close(shifted[1], padded[1, :, 8:92, 0:84])  # x 0, y 8: whole pixels
+    torch.testing.assert_close(shifted[1], padded[1, :, 8:92, 0:84], rtol=0, atol=1e-4)  # x 0, y 8

@@ -23,7 +23,7 @@ SHARED = {
     **{name: ALL for name in ["new_run_dir", "check_run_dir", "seed_everything", "CheckpointError", "NonFiniteError",
                               "save_checkpoint", "load_checkpoint", "check_resume_flags", "with_run_optimizer_flags",
                               "non_finite", "parse_args", "check_flag_rules", "FlagError", "require", "write_config",
-                              "git_commit"]},
+                              "machine", "git_commit"]},
 }
 
 

@@ -623,9 +623,11 @@ def test_a_failed_local_run_is_named_with_the_end_of_its_log(tmp_path):
     result = run_sweep("--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds", "1",
                        f"--flags={TINY} --q-lr -1", "--out", str(tmp_path), "--parallel", "1")
     assert result.returncode == 1
-    failed = result.stdout.split("FAILED ", 1)[1]
-    assert failed.startswith("sac__Hopper-v5__rr1__s1: sac_rr.py exited with 1")
-    assert "error: --q-lr must be > 0 (got -1.0)" in failed  # the script's message, from the end of its log
+    failed = result.stdout.split("FAILED ", 1)[1].splitlines()
+    assert failed[0].startswith("sac__Hopper-v5__rr1__s1 (log: ")
+    # the script's message, then the line naming the run, its script and its exit status; not submitit's traceback
+    assert [line.strip() for line in failed[1:3]] == ["error: --q-lr must be > 0 (got -1.0)",
+                                                      "sac__Hopper-v5__rr1__s1: sac_rr.py exited with 1"]
 
 
 @pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGUSR2])

@@ -42,6 +42,12 @@ def cases():
     yield "scaleac_pixel", dict(feature_dim=0), "--feature-dim"
     yield "scaleac_pixel", dict(buffer_size=1), "--buffer-size"
     yield "scaleac_pixel", dict(frame_stack=0), "--frame-stack"
+    # None from Python where the field is not Optional (it used to be a TypeError deep inside the run)
+    for name in SCRIPTS:
+        yield name, dict(total_timesteps=None), "--total-timesteps"
+        yield name, dict(env_id=None), "--env-id"
+        yield name, dict(seed=None), "--seed"
+        yield name, dict(torch_deterministic=None), "--torch-deterministic"
 
 
 @pytest.mark.parametrize("script, overrides, flag", list(cases()))
@@ -56,6 +62,9 @@ def test_size_and_consistency_flags_are_refused(script, overrides, flag):
 def test_the_defaults_pass(script):
     module, make_args = SCRIPTS[script]
     module.validate_args(make_args())
+    # None where the field is Optional means the suite's or the task's default
+    optional = dict(n_step=None, lr=None) if script == "scaleac_pixel" else dict(learning_starts=None, total_timesteps=6000)
+    module.validate_args(make_args(**optional))
 
 
 @pytest.mark.parametrize("script", list(SCRIPTS))

@@ -24,7 +24,6 @@ import time
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
-from functools import partial
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 # headless rendering by default; must be set before MuJoCo or dm_control is imported
@@ -1199,15 +1198,16 @@ class Run:
         self.sps_origin = self.sps_origin or (time.time(), step - 1)
         if stats and not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
             bad = [tag for tag, value in stats.items() if not torch.isfinite(value).all()]
-            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else \
-                "no checkpoint was written"
+            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else "no checkpoint yet"
             raise NonFiniteError(f"non-finite {', '.join(bad)} at agent step {step} (after {progress.critic_updates} "
                                  f"gradient updates); non-finite values in: "
                                  f"{', '.join(non_finite(self.state['agent'].state_dict())) or 'none'}; {kept}")
-        if step % self.args.log_interval == 0:
-            self.log({**stats, **charts, "charts/SPS": self.sps(step), "charts/frames": step * self.args.action_repeat,
-                      "charts/gradient_updates": progress.critic_updates,
-                      "charts/actor_updates": progress.actor_updates}, step)
+        if step % self.args.log_interval == 0:  # on CUDA with the GPU's peak memory: what a run needs of a GPU
+            peak = {"charts/gpu_peak_memory_gib": torch.cuda.max_memory_allocated(self.device) / 2**30} \
+                if self.device.type == "cuda" else {}
+            counts = {"charts/frames": step * self.args.action_repeat, "charts/actor_updates": progress.actor_updates,
+                      "charts/gradient_updates": progress.critic_updates}
+            self.log({**stats, **peak, **charts, "charts/SPS": self.sps(step), **counts}, step)
 
     def end_step(self, episode_done: bool) -> int:
         """The end of an agent step. The bar moves on, and a checkpoint is written when a stop signal came or
@@ -1341,8 +1341,7 @@ class NonFiniteError(RuntimeError):
 
 
 def with_run_optimizer_flags(stored: dict, current: dict) -> dict:
-    """A stored state_dict whose optimizers take this run's implementation flags (`current`'s). Moments
-    and step counts stay the checkpoint's, but --cudagraphs needs capturable Adam whatever it was before."""
+    """A stored state_dict with this run's optimizer flags (`current`'s): --cudagraphs needs capturable Adam."""
     out = dict(stored)
     for name, value in current.items():
         if isinstance(value, dict) and "param_groups" in value:
@@ -1363,8 +1362,7 @@ def non_finite(state: dict) -> list:
 
 
 def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a full
-    disk during the write leaves the previous checkpoint whole."""
+    """Atomic: written beside the old one, flushed, renamed over it: a kill or full disk keeps the old one whole."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -1422,7 +1420,9 @@ def make_update_step(agent, rb: FrameReplayBuffer, args: Args):
     the CPU each update's activations stay on the heap (updates_on_the_heap)."""
     steps = {}
     for with_actor in (False, True):
-        update_step = partial(agent.update, rb, with_actor)
+        def update_step(with_actor=with_actor) -> dict:
+            return agent.update(rb, with_actor)
+
         update_step = torch.compile(update_step) if args.compile else update_step
         steps[with_actor] = CudaGraphed(update_step, key=lambda: rb.version) if args.cudagraphs else update_step
 

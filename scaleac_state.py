@@ -23,7 +23,6 @@ import sys
 import time
 from contextlib import suppress
 from dataclasses import asdict, dataclass, field, replace
-from functools import partial
 from typing import Literal, Optional, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
@@ -689,9 +688,8 @@ class DMCEnv(gym.Env):
     def time_step_to_gym(self, time_step):
         """(obs, reward, terminated, truncated) of a dm_env TimeStep."""
         terminated = bool(time_step.last() and time_step.discount == 0.0)
-        truncated = bool(time_step.last() and not terminated)
         obs = np.concatenate([np.asarray(time_step.observation[k], dtype=np.float32).ravel() for k in self._obs_keys])
-        return obs, float(time_step.reward or 0.0), terminated, truncated
+        return obs, float(time_step.reward or 0.0), terminated, bool(time_step.last() and not terminated)
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
@@ -956,13 +954,14 @@ class Run:
         self.sps_origin = self.sps_origin or (time.time(), step - 1)
         if not bool(torch.stack([torch.isfinite(v).all() for v in stats.values()]).all()):
             bad = [tag for tag, value in stats.items() if not torch.isfinite(value).all()]
-            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else \
-                "no checkpoint was written"
+            kept = f"the last good checkpoint {self.path} is kept" if os.path.exists(self.path) else "no checkpoint yet"
             raise NonFiniteError(f"non-finite {', '.join(bad)} at env step {step} (after {progress.critic_updates} "
                                  f"gradient updates); non-finite values in: "
                                  f"{', '.join(non_finite(self.state['agent'].state_dict())) or 'none'}; {kept}")
-        if step % self.args.log_interval == 0:
-            self.log({**stats, "charts/SPS": self.sps(step), "charts/gradient_updates": progress.critic_updates,
+        if step % self.args.log_interval == 0:  # on CUDA with the GPU's peak memory: what a run needs of a GPU
+            peak = {"charts/gpu_peak_memory_gib": torch.cuda.max_memory_allocated(self.device) / 2**30} \
+                if self.device.type == "cuda" else {}
+            self.log({**stats, **peak, "charts/SPS": self.sps(step), "charts/gradient_updates": progress.critic_updates,
                       "charts/actor_updates": progress.actor_updates}, step)
 
     def end_step(self, episode_done: bool) -> int:
@@ -1095,8 +1094,7 @@ class NonFiniteError(RuntimeError):
 
 
 def with_run_optimizer_flags(stored: dict, current: dict) -> dict:
-    """A stored state_dict whose optimizers take this run's implementation flags (`current`'s). Moments
-    and step counts stay the checkpoint's, but --cudagraphs needs capturable Adam whatever it was before."""
+    """A stored state_dict with this run's optimizer flags (`current`'s): --cudagraphs needs capturable Adam."""
     out = dict(stored)
     for name, value in current.items():
         if isinstance(value, dict) and "param_groups" in value:
@@ -1117,8 +1115,7 @@ def non_finite(state: dict) -> list:
 
 
 def save_checkpoint(state: dict, path: str) -> None:
-    """Atomic: written beside the old one, flushed to disk, then renamed over it, so a kill or a full
-    disk during the write leaves the previous checkpoint whole."""
+    """Atomic: written beside the old one, flushed, renamed over it: a kill or full disk keeps the old one whole."""
     tmp = f"{path}.tmp"
     try:
         with open(tmp, "wb") as f:
@@ -1175,7 +1172,9 @@ def make_update_step(agent, rb: ReplayBuffer, args: Args):
     arguments, so that it can be compiled or captured as a CUDA graph whole; plain without the flags."""
     steps = {}
     for with_actor in (False, True):
-        update_step = partial(agent.update, rb, with_actor)
+        def update_step(with_actor=with_actor) -> dict:
+            return agent.update(rb, with_actor)
+
         update_step = torch.compile(update_step) if args.compile else update_step
         steps[with_actor] = CudaGraphed(update_step) if args.cudagraphs else update_step
 

@@ -76,6 +76,7 @@ RUN_INFO_INTERVAL_S = 60.0  # how often a running job adds its wall time to run.
 STOPPED_EXITS = {128 + signal.SIGTERM, 128 + signal.SIGUSR2, 128 + signal.SIGINT}
 CHECKPOINT_WAIT_S = 300  # from SIGTERM to SIGKILL: a pixel checkpoint (replay included) is tens of GB
 MAX_REQUEUES = 1000
+GPU_PEAK_TAG = "charts/gpu_peak_memory_gib"  # the scripts log it on CUDA
 FAILED_LOG_LINES = 15  # of a failed local run's log, printed with its name
 
 
@@ -361,14 +362,16 @@ def cost_sentence(cost: dict) -> str:
 # ---------------------------------------------------------------------------------------------
 # What a finished run leaves behind
 # ---------------------------------------------------------------------------------------------
-def export_scalars(run_dir: str) -> int:
-    """Every scalar of the run's event files as `scalars.csv` (tag, step, value), via tbparse."""
+def export_scalars(run_dir: str) -> dict:
+    """Every scalar of the run's event files as `scalars.csv` (tag, step, value), via tbparse. Returns
+    what run.json takes from them: the GPU's peak memory (on CUDA), what a job of this run needs."""
     from tbparse import SummaryReader
 
     frame = SummaryReader(run_dir, pivot=False).scalars
     frame = frame[["tag", "step", "value"]].sort_values(["tag", "step"], kind="stable")
     frame.to_csv(os.path.join(run_dir, SCALARS_NAME), index=False, float_format="%.6g")
-    return len(frame)
+    peak = frame[frame["tag"] == GPU_PEAK_TAG]["value"]
+    return {"gpu_peak_memory_gib": round(float(peak.max()), 3)} if len(peak) else {}
 
 
 def git_commit() -> str:
@@ -395,7 +398,8 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, {gpu}, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finished: bool, commit: str) -> None:
+def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finished: bool, commit: str,
+                   **measured) -> None:
     path = os.path.join(run_dir, RUN_INFO_NAME)
     info = {}
     if os.path.exists(path):
@@ -406,7 +410,7 @@ def write_run_info(run_dir: str, point: Point, cmd: list, wall_s: float, finishe
                                                  else c) for c in cmd[1:]),
                  "commit": info.get("commit", commit), "machine": machine(),
                  "wall_s": round(info.get("wall_s", 0.0) + wall_s, 3), "finished": finished,
-                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) if finished else None})
+                 "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()) if finished else None, **measured})
     if "first_command" not in info:
         info["first_command"] = info["command"]
     os.makedirs(run_dir, exist_ok=True)
@@ -452,8 +456,8 @@ class RunJob(Checkpointable):
             failure = failure_line(self.point, cmd[1], returncode)
             print(failure, file=sys.stderr, flush=True)  # ends the script's part of the job's log (log_tail)
             raise RuntimeError(failure)
-        export_scalars(run_dir)
-        write_run_info(run_dir, self.point, cmd, 0.0, True, commit)  # scalars.csv now exists
+        measured = export_scalars(run_dir)
+        write_run_info(run_dir, self.point, cmd, 0.0, True, commit, **measured)  # scalars.csv now exists
         return f"{self.point.name}: done"
 
     def checkpoint(self, *args, **kwargs):

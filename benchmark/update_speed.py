@@ -610,6 +610,7 @@ def main():
     parser.add_argument("--quick", action="store_true", help="2 windows of 20 updates, Hopper sizes only")
     parser.add_argument("--no-compile", action="store_true", help="skip the rows with --compile (each compile takes ~1 min)")
     parser.add_argument("--device", default="cpu", help="cpu or cuda; on cuda, --cudagraphs rows come first")
+    parser.add_argument("--exact", action="store_true", help="--only names whole rows (each row its own run)")
     parser.add_argument("--only", nargs="+", metavar="TEXT",
                         help="only the rows whose name contains one of these (e.g. cudagraphs scaleac_pixel); "
                              "the run-throughput and size lines only with `throughput` among them")
@@ -667,7 +668,11 @@ def main():
         graphed.append(("sac_rr Hopper, --cudagraphs", (tuned, "sac", dict(hopper, extra={"cudagraphs": True})),
                         (default, "plain", dict(hopper, num_critics=2, policy_update_interval=1))))
         configs = graphed + configs
-        if not opts.no_compile:  # with compile too, last: Hopper only, each compile of the two update steps takes a while
+        if not opts.no_compile:  # the user's command's size compiled; and with graphs too, Hopper only (compiles are slow)
+            humanoid = dict(obs_dim=SIZES["Humanoid"][0], act_dim=SIZES["Humanoid"][1])
+            configs.append(("scaleac_state Humanoid (348, 17) T_theta=20, --compile",
+                            (tuned, "scaleac", dict(humanoid, policy_update_interval=20, extra={"compile": True})),
+                            (default, "plain", dict(humanoid, num_critics=10, policy_update_interval=20))))
             configs.append(("scaleac_state Hopper T_theta=20, --cudagraphs --compile",
                             (tuned, "scaleac", dict(hopper, policy_update_interval=20,
                                                     extra={"cudagraphs": True, "compile": True})),
@@ -682,7 +687,7 @@ def main():
                         pixel_updates))
     configs.sort(key=lambda config: "--compile" in config[0])  # compiling takes minutes: those rows last
     if opts.only:
-        configs = [c for c in configs if any(text in c[0] for text in opts.only)]
+        configs = [c for c in configs if any(text == c[0] if opts.exact else text in c[0] for text in opts.only)]
 
     rows, pixel = [], None
     specs = {c[0]: (c[1][1], c[1][2]) for c in configs}  # each row's kind and sizes, for --rates-out

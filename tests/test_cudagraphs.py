@@ -11,7 +11,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import fill_pixel_buffer, fill_state_buffer, resolved_args, trained
+from conftest import fill_pixel_buffer, fill_state_buffer, read_scalars, resolved_args, trained
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA graphs need a GPU")
 CUDA = torch.device("cuda")
@@ -135,6 +135,9 @@ def test_short_cudagraphs_runs(tmp_path):
     out = trained(sa, sa.Args(replay_ratio=4, policy_update_interval=2, **common), run_dir=str(tmp_path / "scaleac"))
     assert out["critic_updates"] == 4 * 300
     assert_trained(out["agent"], out["agent"].initial_params)
+    peak = read_scalars(str(tmp_path / "scaleac"))["charts/gpu_peak_memory_gib"]  # on CUDA, at every log step
+    assert len(peak) == 3 and all(0 < value < torch.cuda.get_device_properties(0).total_memory / 2**30
+                                  for _, value in peak)
 
 
 def assert_trained(agent, initial: dict):
@@ -162,8 +165,9 @@ def test_pixel_graph_is_recorded_again_after_the_storage_grows():
 def test_resume_with_cudagraphs_from_an_eager_checkpoint(tmp_path):
     """A run checkpointed without --cudagraphs continues with it: the optimizers are made capturable
     again after loading (the checkpoint's param groups say capturable=False)."""
-    common = dict(env_id="InvertedPendulum-v5", learning_starts=300, batch_size=64, eval_interval=0,
-                  dormant_interval=0, progress_bar=False, log_interval=100)
+    # small sizes: what is tested is the optimizers' flag after loading (ScaleAC's default RR 64 made 6,400 updates)
+    common = dict(env_id="InvertedPendulum-v5", learning_starts=300, batch_size=64, eval_interval=0, replay_ratio=2,
+                  hidden_dim=32, dormant_interval=0, progress_bar=False, log_interval=100)
     for module, name in ((sac_rr, "sac"), (sa, "scaleac")):
         first = trained(module, module.Args(total_timesteps=400, **common), run_dir=str(tmp_path / name))
         resumed = trained(module, module.Args(total_timesteps=500, resume=first["checkpoint_path"], cudagraphs=True,

@@ -666,3 +666,17 @@ def test_the_cost_says_which_rates_are_approximations():
                                  "seeds": [1]})
     assert sweep.grid_cost([walker])["approximations"] == [
         "drqv2 on walker-stand: batch 512, priced at the rate of batch 256 (no row at its batch size)"]
+
+
+def test_run_json_keeps_the_gpu_peak_memory_a_run_logged(tmp_path):
+    """What a GPU job of the run needs: the largest charts/gpu_peak_memory_gib the script logged (on CUDA
+    only; a CPU run's run.json has none)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    for name, peaks in (("gpu", [1.5, 2.25, 2.0]), ("cpu", [])):
+        with SummaryWriter(str(tmp_path / name)) as writer:
+            writer.add_scalar("charts/SPS", 10.0, 1)
+            for step, value in enumerate(peaks, 1):
+                writer.add_scalar(sweep.GPU_PEAK_TAG, value, step)
+        measured = sweep.export_scalars(str(tmp_path / name))
+        assert measured == ({"gpu_peak_memory_gib": 2.25} if peaks else {})

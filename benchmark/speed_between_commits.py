@@ -1,6 +1,6 @@
 """Training speed of the three scripts at another commit and in this checkout, on one machine.
 
-    python benchmark/speed_between_commits.py --base f164d92     # ~6 minutes on 2 cores
+    python benchmark/speed_between_commits.py --base f164d92     # ~12 minutes on 2 cores
     python benchmark/speed_between_commits.py --base f164d92 --quick
 
 A change to the scripts' structure (not their maths) should leave their speed as it was. For each
@@ -30,9 +30,10 @@ STATE = ["--env-id", "Hopper-v5", "--total-timesteps", "1150", "--learning-start
 COMMANDS = {
     "sac_rr.py": STATE,
     "scaleac_state.py": STATE,
-    # 120 learning steps of DrQ-v2's update at batch 64 (the CPU's share of a pixel update is the convolutions)
+    # 120 learning steps of DrQ-v2's update at batch 64 and replay ratio 1 (the CPU's share of a pixel
+    # update is the convolutions; at visual ScaleAC's default ratio 8 one run takes 5 minutes here)
     "scaleac_pixel.py": ["--env-id", "cartpole-swingup", "--total-timesteps", "200", "--learning-starts", "80",
-                         "--batch-size", "64", "--eval-interval", "0", "--dormant-interval", "0",
+                         "--batch-size", "64", "--replay-ratio", "1", "--eval-interval", "0", "--dormant-interval", "0",
                          "--checkpoint-interval", "0", "--no-progress-bar"],
 }
 QUICK_STEPS = {"sac_rr.py": "1030", "scaleac_state.py": "1030", "scaleac_pixel.py": "100"}

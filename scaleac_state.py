@@ -234,7 +234,7 @@ class EnsembleLinear(nn.Module):
 
 
 class EnsembleCritic(nn.Module):
-    """N soft Q-functions Q_i(s, a), each a 2x256 ReLU MLP, evaluated in one pass."""
+    """N soft Q-functions Q_i(s, a), each an MLP of two ReLU layers of --hidden-dim units, in one pass."""
 
     def __init__(self, num_critics: int, obs_dim: int, act_dim: int, hidden_dim: int, style: str = "redq"):
         super().__init__()
@@ -259,7 +259,7 @@ class EnsembleCritic(nn.Module):
 
 
 class Actor(nn.Module):
-    """Tanh-Gaussian policy pi_theta(a|s): a 2x256 ReLU trunk with mean and log-sigma heads."""
+    """Tanh-Gaussian policy pi_theta(a|s): two ReLU layers of --hidden-dim units, mean and log-sigma heads."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden_dim: int, action_low, action_high, style: str = "redq"):
         super().__init__()

@@ -7,6 +7,7 @@ import inspect
 import json
 import os
 import re
+import sys
 
 import pytest
 
@@ -257,14 +258,60 @@ def test_the_code_name_check_catches_a_name_that_does_not_exist():
 
 
 def test_every_class_member_the_teaching_pages_cite_exists():
-    """docs/learn.md and the README walk through the code by name: each `Class.member` of one of the
-    scripts' classes that they cite exists."""
+    """Every page (docs/*.md and the README: learn.md and results.md walk through the code by name):
+    each `Class.member` of one of the scripts' classes that it cites exists."""
     names = {}
     for script in PAGES.values():
         for name, members in script_names(script).items():
             names.setdefault(name, set()).update(members)
-    for path in (os.path.join(ROOT, "docs", "learn.md"), os.path.join(ROOT, "README.md")):
+    for path in DOCS:
         with open(path) as f:
             text = f.read()
         missing = [n for n in missing_code_names(text, names) if re.fullmatch(r"[A-Z]\w*\.\w+", n)]
         assert not missing, f"{os.path.relpath(path, ROOT)} cites code names no script has: {missing}"
+
+
+# -- docs/learn.md: the worked numbers, recomputed from the scripts' own schedules -----------------
+def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monkeypatch):
+    """learn.md's run at replay ratio 64 and its timeline: the event and reset counts from the same
+    schedules benchmark/timeline.py reads, the actor's steps of one env step from a real train() step,
+    the arithmetic from the scripts' defaults. A changed default or schedule makes the page wrong."""
+    sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+    import timeline
+    import scaleac_state as sa
+    from conftest import trained
+
+    with open(os.path.join(ROOT, "docs", "learn.md")) as f:
+        text = " ".join(f.read().split())
+    said = []
+    for env_id, total in timeline.SUITES.values():
+        events = timeline.shrink_perturb_steps(env_id, total)
+        learning_starts = sa.suite_defaults(sa.Args(env_id=env_id)).learning_starts
+        trained_events = [t for t in events if t > learning_starts]
+        resets = timeline.sr_sac_reset_steps(env_id, total)
+        said.append((len(events), len(trained_events), learning_starts, resets))
+    (hopper_events, hopper_trained, hopper_start, hopper_resets), (dmc_events, dmc_trained, dmc_start, dmc_resets) = said
+    assert (f"{hopper_events} S&P events, {hopper_trained} after the {hopper_start:,} random steps, and SR-SAC "
+            f"resets at {hopper_resets[0] // 1000}k, {hopper_resets[1] // 1000}k, ..., {hopper_resets[-1] // 1000}k "
+            f"({len(hopper_resets)})") in text
+    assert (f"{dmc_events} events, {dmc_trained} after the {dmc_start:,} random steps, and {len(dmc_resets)} resets "
+            f"from {dmc_resets[0] // 1000}k to {dmc_resets[-1] // 1000}k") in text
+    assert f"S&P fires at every multiple of 2,000: {hopper_events} events" in text
+    assert f"so {hopper_trained} act on trained critics" in text
+
+    args = sa.suite_defaults(sa.Args(env_id="Hopper-v5"))
+    rr, batch, interval = args.replay_ratio, args.batch_size, args.shrink_perturb_interval
+    assert (rr, args.policy_update_interval, args.num_critics) == (64, 20, 10)
+    # one env step of train() at these ratios (small networks): which updates also step the actor
+    monkeypatch.chdir(tmp_path)
+    small = sa.Args(env_id="Hopper-v5", total_timesteps=101, learning_starts=100, batch_size=8, hidden_dim=8,
+                    eval_interval=0, dormant_interval=0, checkpoint_interval=0, progress_bar=False)
+    actor_steps = trained(sa, small)["actor_updates"]
+    assert actor_steps == 4 and f"and {actor_steps} actor steps (after critic updates 20, 40, 60 and the last, 64" in text
+    assert "The gaps between actor steps are therefore 20, 20, 20 and 4 critic updates" in text
+    assert f"{rr} minibatches of {batch} transitions are sampled ({rr * batch:,} transition reads)" in text
+    assert (f"Between two S&P events ({interval:,} env steps): {rr * interval:,} critic steps, "
+            f"{actor_steps * interval:,} actor steps and {rr * batch * interval / 1e6:.1f} million transition reads") in text
+    alpha = args.shrink_perturb_alpha
+    assert (f"{alpha:.0%} after one, {alpha ** 5:.0%} after 5, {alpha ** 10:.0%} after 10, "
+            f"{alpha ** 20:.1%} after 20") in text

@@ -10,12 +10,14 @@
 #   CPU dry run (a typo fails here, not on the GPU's minutes), and a planted hang in one stage:
 #      GPU_SESSION_DRY_RUN=1 bash benchmark/gpu_session.sh
 #      GPU_SESSION_DRY_RUN=1 GPU_SESSION_BREAK=3_strict bash benchmark/gpu_session.sh
+#      GPU_SESSION_DRY_RUN=1 GPU_SESSION_BREAK=3_strict:test bash benchmark/gpu_session.sh  # inside a test
+#      GPU_SESSION_DRY_RUN=1 GPU_SESSION_BREAK=0_setup bash benchmark/gpu_session.sh  # in the setup
 #
 # Each step has a hard cap: `timeout` sends SIGTERM, and SIGKILL 5 s later (the training loops only
 # note a SIGTERM, so a process stuck in a CUDA call would hold the command to the tool's limit).
 # Worst case, every step hanging to its SIGKILL: setup 30 + machine query 15 + EGL check 15, stages
-# 1-4 at 75 + 2 x 40 + 60 + 3 x 30 (each update-speed row its own cap), 5 s more per cap: 410 s, under
-# 7 minutes; the optional part (--no-torch-deterministic, --compile rows) only runs within 420 s.
+# 1-4 at 75 + 2 x 40 + 60 + 3 x 40 (each update-speed row its own cap), 5 s more per cap: 440 s, under
+# 7.5 minutes; the optional part (--no-torch-deterministic, --compile rows) only runs within 420 s.
 # The summary is written before the setup and after every step. Without the carried .whl/ the
 # session stops at once and says what to carry. A skipped test in a GPU stage counts as a failure
 # (SCALEAC_REQUIRE_RENDERING=1 too); pytest names each test as it starts (-v) and, with the carried
@@ -38,7 +40,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu_session_out}
 DRY=${GPU_SESSION_DRY_RUN:-0}
-BREAK=${GPU_SESSION_BREAK:-}  # a stage name, or 0_setup: that step hangs (ignoring SIGTERM) to test the caps
+BREAK=${GPU_SESSION_BREAK:-}  # a stage, 0_setup, or a pytest stage's NAME:test: it hangs, ignoring SIGTERM
 LOGS=$(mktemp -d)/logs
 mkdir -p "$OUT" "$LOGS"
 SUMMARY="$OUT/summary.txt"
@@ -139,7 +141,7 @@ for case in (c for s in suites for c in s.iter("testcase") if c.find("failure") 
 EOF
     elif [ $rc = 124 ] || [ $rc = 137 ]; then  # cut off: pytest -v named the test it was in
         local last
-        last=$(grep -oE '^tests/[^ ]+::[^ ]+' "$LOGS/$name.txt" | tail -n 1)
+        last=$(grep -oE '^[^ ]+\.py::[^ ]+' "$LOGS/$name.txt" | tail -n 1)
         [ -n "$last" ] && say "  cut off in: $last"
     fi
     bundle
@@ -151,6 +153,11 @@ say "per-test timeout: $([ ${#PYTEST_TIMEOUT[@]} -gt 0 ] && echo "$PER_TEST_S s 
 pytest_stage() {  # pytest_stage NAME CAP_S TESTS...
     local name=$1 cap=$2
     shift 2
+    if [ "$BREAK" = "$name:test" ]; then  # a planted hang inside a test: the summary must name it
+        printf 'import signal, time\n\n\ndef test_planted_hang():\n    signal.signal(signal.SIGTERM, lambda *a: None)\n    time.sleep(10**6)\n' \
+            > "$LOGS/test_planted_hang.py"
+        set -- "$LOGS/test_planted_hang.py"
+    fi
     stage "$name" "$cap" python3 -m pytest -v -p no:cacheprovider -rs "${PYTEST_TIMEOUT[@]}" \
         --junitxml="$LOGS/$name.xml" "$@"
 }
@@ -199,13 +206,13 @@ if [ "$DRY" = 1 ]; then  # one Humanoid row on CPU: the pixel rows alone would t
     SPEED=(python3 benchmark/update_speed.py --device cpu --threads 1 --windows 1 --window-updates 2 --no-compile)
     ROWS=("scaleac_state Humanoid (348, 17) T_theta=20, replay ratio 64")
 else
-    SPEED=(python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 --no-compile)
+    SPEED=(python3 benchmark/update_speed.py --device cuda --windows 2 --window-updates 200 --no-compile)
     ROWS=("scaleac_state Humanoid (348, 17) T_theta=20, replay ratio 64"
           "scaleac_state Humanoid T_theta=20, replay ratio 64, --cudagraphs"
           "scaleac_pixel N=10 (batch 256, T_theta=1)")
 fi
 for i in "${!ROWS[@]}"; do
-    stage "4_update_speed_$i" 30 "${SPEED[@]}" --exact --only "${ROWS[$i]}" --rates-out "$LOGS/rates_$i.json"
+    stage "4_update_speed_$i" 40 "${SPEED[@]}" --exact --only "${ROWS[$i]}" --rates-out "$LOGS/rates_$i.json"
     grep -h "^  done (" "$LOGS/4_update_speed_$i.txt" >> "$SUMMARY" || say "  (no number: ${ROWS[$i]})"
 done
 python3 - "$LOGS" > "$LOGS/rates.json" 2>> "$LOGS/4_rates_merge.txt" <<'EOF'

@@ -315,3 +315,47 @@ def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monk
     alpha = args.shrink_perturb_alpha
     assert (f"{alpha:.0%} after one, {alpha ** 5:.0%} after 5, {alpha ** 10:.0%} after 10, "
             f"{alpha ** 20:.1%} after 20") in text
+
+
+def test_the_shrink_perturb_box_of_learn_md_runs_and_computes_what_the_script_does():
+    """learn.md's plain-PyTorch S&P and RAS, run on a network that is not this project's: the same
+    parameters as the script's shrink_perturb_ bit for bit, exactly Eq. (6) at alpha's ends, theta_0
+    through a state_dict round trip, and RAS's one z per transition."""
+    import copy
+
+    import torch
+    import scaleac_state as sa
+
+    with open(os.path.join(ROOT, "docs", "learn.md")) as f:
+        text = f.read()
+    block = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if "class ShrinkPerturb" in b)
+    namespace = {}
+    exec(compile(block, "learn.md", "exec"), namespace)
+    torch.manual_seed(0)
+    critic = torch.nn.Sequential(torch.nn.Linear(5, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1))
+    critic_target = copy.deepcopy(critic)
+    shrink_perturb = namespace["ShrinkPerturb"](critic, critic_target, alpha=0.8)
+    initial = [p.detach().clone() for p in critic.parameters()]
+    with torch.no_grad():
+        for p in list(critic.parameters()) + list(critic_target.parameters()):
+            p.add_(torch.randn_like(p))
+    trained = [p.detach().clone() for p in critic.parameters()]
+    expected = [p.clone() for p in trained]
+    sa.shrink_perturb_(expected, initial, 0.8)
+    shrink_perturb()
+    assert all(torch.equal(p, e) for p, e in zip(critic.parameters(), expected))  # the script's own op
+    for p, before, p0 in zip(critic.parameters(), trained, initial):
+        torch.testing.assert_close(p, 0.8 * before + 0.2 * p0)
+    saved = shrink_perturb.state_dict()
+    fresh = namespace["ShrinkPerturb"](critic, critic_target, alpha=0.0)
+    fresh.load_state_dict(saved)
+    fresh()  # alpha 0: every parameter back to theta_0 exactly, the target's too
+    assert all(torch.equal(p, p0) for p, p0 in zip(critic.parameters(), initial))
+    assert all(torch.equal(p, p0) for p, p0 in zip(critic_target.parameters(), initial))
+
+    obs, next_obs = torch.randn(64, 5), torch.randn(64, 5)
+    scaled, scaled_next = namespace["random_amplitude_scaling"](obs, next_obs)
+    z = scaled / obs
+    torch.testing.assert_close(z, z[:, :1].expand(-1, 5))
+    torch.testing.assert_close(scaled_next / next_obs, z)
+    assert 0.8 <= z.min() and z.max() <= 1.2 and z[:, 0].std() > 0.05  # one z per transition, not one per batch

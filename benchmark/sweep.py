@@ -109,12 +109,14 @@ class Point:
         return METHODS[self.method][0]
 
     def argv(self, threads: int) -> list:
-        """The script's flags: the method's, the grid point's, the grid's, then the variant's."""
+        """The script's flags: the method's name as --exp-name (what openrlbenchmark and W&B group runs
+        by), the method's flags, the grid point's, the grid's, then the variant's."""
         ratio = f"{self.replay_ratio:g}"
         if self.script != "scaleac_pixel.py":
             ratio = str(int(self.replay_ratio))
-        argv = [*METHODS[self.method][1], "--env-id", self.env_id, "--replay-ratio", ratio, "--seed", str(self.seed),
-                *self.flags, *self.variant_flags, "--run-name", self.name, "--no-progress-bar"]
+        argv = ["--exp-name", self.method, *METHODS[self.method][1], "--env-id", self.env_id, "--replay-ratio", ratio,
+                "--seed", str(self.seed), *self.flags, *self.variant_flags, "--run-name", self.name,
+                "--no-progress-bar"]
         if threads:
             argv += ["--num-threads", str(threads)]
         return argv
@@ -176,7 +178,8 @@ def without_default_variant(point: Point) -> Point:
 
 
 CONFIGURATIONS = {}  # configuration()'s answers by script and flags: every seed of a point parses the same
-RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume")  # how a run is run, not what it computes
+# how a run is run or named, not what it computes (a run made before --exp-name named the method is the same run)
+RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume", "exp_name")
 
 
 def configuration(point: Point) -> dict:

@@ -94,6 +94,26 @@ def test_a_run_directory_made_with_other_flags_is_refused_not_skipped(tmp_path):
         sweep.main([*argv, "--flags=--total-timesteps 300000"])
 
 
+def test_each_run_is_named_by_its_method_and_an_earlier_run_of_it_still_counts(tmp_path):
+    """openrlbenchmark and W&B group runs by exp_name: a sweep run's is its method (REDQ and ScaleAC are
+    both scaleac_state.py). A run made before this, under the script's default exp_name, is the same
+    run: exp_name names a run, it computes nothing."""
+    points = sweep.expand_grid({"methods": ["redq", "scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [20],
+                                "seeds": [1]})
+    for point in points:
+        argv = point.argv(1)
+        assert argv[argv.index("--exp-name") + 1] == point.method
+        assert sweep.load_script(point.script).parse_args(argv).exp_name == point.method
+    point = points[1]
+    run_dir = tmp_path / "runs" / point.name
+    run_dir.mkdir(parents=True)
+    module = sweep.load_script(point.script)
+    before = vars(module.parse_args([a for a in point.argv(1) if a not in ("--exp-name", point.method)]))
+    assert before["exp_name"] == "scaleac_state"
+    (run_dir / "config.json").write_text(json.dumps({"flags": json.loads(json.dumps(before))}))
+    assert sweep.recorded_mismatch(str(run_dir), point) is None
+
+
 def test_bad_grid_is_refused_in_one_line(tmp_path):
     result = run_sweep("--methods", "scaleac", "nope", "--env-ids", "Hopper-v5", "--replay-ratios", "8",
                        "--seeds", "1", "--dry-run", "--out", str(tmp_path))

@@ -1291,8 +1291,8 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
 
 
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int], ran: dict) -> None:
-    """`config.json`: every flag, the defaults resolved from them, torch's version, the commit and `ran` (the
-    machine, the replay capacity); each resume adds the flags it changed (old and new) and its own `ran`."""
+    """`config.json`: every flag, the defaults resolved from them, and where the run started (torch, the commit,
+    `ran`: the machine, the replay capacity); each resume adds the flags it changed (old, new) and its own."""
     path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
               "commit": git_commit(), **ran, "resumes": []}
@@ -1302,6 +1302,7 @@ def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[
         changed = {k: [before["flags"].get(k), v] for k, v in vars(args).items() if before["flags"].get(k) != v}
         config["resumes"] = before["resumes"] + [{"global_step": resumed_at, "changed": changed,
                                                   "torch": config["torch"], "commit": config["commit"], **ran}]
+        config.update({k: before[k] for k in ("torch", "commit", *ran) if k in before and k != "replay_capacity"})
     with open(f"{path}.tmp", "w") as f:
         json.dump(config, f, indent=1)
     os.replace(f"{path}.tmp", path)

@@ -260,7 +260,7 @@ def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script
 
 
 @pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
-def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_path, rendering):
+def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_path, rendering, monkeypatch):
     """config.json: every flag, the suite defaults resolved from them (--actor-q, --network-style,
     ...), torch's version and the commit, so a results folder says what its runs were; a resume
     records the flags it changed and their old values."""
@@ -285,15 +285,21 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     assert config["resolved"].pop(extra) and config["resolved"] == {
         k: v for k, v in resolved.items() if v != config["flags"][k]} and config["resolved"]
     step = torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"]
+    # resumed on "another machine": the top level keeps where the run started, the resume says where it went on
+    elsewhere = {**module.machine(torch.device("cpu")), "device": "cuda (another GPU)", "torch_threads": 64}
+    monkeypatch.setattr(module, "machine", lambda device: elsewhere)
     longer = trained(module, module.Args(**{**vars(args), "total_timesteps": step + 10, "resume": out["run_dir"]}))
     with open(path) as f:
         resumed = json.load(f)
     buffer = longer["buffer"]  # a longer run's replay holds more
-    ran["replay_capacity"] = buffer.max_capacity if script == "scaleac_pixel" else buffer.capacity
+    capacity = buffer.max_capacity if script == "scaleac_pixel" else buffer.capacity
     assert resumed["flags"]["total_timesteps"] == step + 10
+    assert {k: resumed[k] for k in ran} == {**ran, "replay_capacity": capacity}
+    assert resumed["commit"] == config["commit"] and resumed["torch"] == config["torch"]
     assert resumed["resumes"] == [{"global_step": step, "changed": {"total_timesteps": [args.total_timesteps, step + 10],
                                                                     "resume": [None, out["run_dir"]]},
-                                   "torch": torch.__version__, "commit": config["commit"], **ran}]
+                                   "torch": torch.__version__, "commit": config["commit"], **elsewhere,
+                                   "replay_capacity": capacity}]
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa, px])

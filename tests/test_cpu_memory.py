@@ -53,7 +53,8 @@ def env_step_updates():  # the training loop's Lines 5 and 14: 5 critic updates,
         update(n == 5)
 
 
-env_step_updates()  # warm-up: Adam state, first allocations
+for _ in range(3):  # warm-up: Adam state, first allocations, the heap grown to an update's peak
+    env_step_updates()
 start = faults()
 for _ in range(2):
     env_step_updates()

@@ -1087,19 +1087,19 @@ class Run:
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
         # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
         from torch.utils.tensorboard import SummaryWriter
-        resolved = {"difficulty": difficulty(self.args.env_id),
+        defaults_used = {"difficulty": difficulty(self.args.env_id),
                     **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
         if self.args.track:
             import wandb
             name = os.path.basename(self.dir)
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(self.flags), **resolved}, name=name, id=name, resume="allow", save_code=True)
+                       config={**vars(self.flags), **defaults_used}, name=name, id=name, resume="allow", save_code=True)
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
         ran = {"replay_capacity": min(self.args.buffer_size, 2 * self.args.total_timesteps + 2), **machine(self.device)}
-        write_config(self.dir, self.flags, resolved, self.last_save, ran)
+        write_config(self.dir, self.flags, defaults_used, self.last_save, ran)
         if self.last_save is None:  # the hyperparameters with the suite defaults actually used
-            table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in resolved.items()}}
+            table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in defaults_used.items()}}
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{key}|{value}|" for key, value in table.items()))
         self.bar = tqdm(initial=self.last_save or 0, total=self.args.total_timesteps, unit="step", dynamic_ncols=True,

@@ -1,24 +1,36 @@
-"""The mechanism of Shrink & Perturb, shown small: critics driven dormant by a high replay ratio on
-a small task, then one S&P event at several alphas, and the critics' dormant ratio before, right
+"""The mechanism of Shrink & Perturb, shown small and over seeds: critics driven dormant by a high
+replay ratio on a small task, then one S&P event at several alphas, and three measures before, right
 after, and while training goes on (docs/learn.md quotes the output).
 
-    python benchmark/shrink_perturb_small.py --out docs/figures/shrink_perturb_small \\
+    python benchmark/shrink_perturb_small.py --workers 2 --out docs/figures/shrink_perturb_small \\
         > benchmark/results/shrink_perturb_small.txt
 
+For each seed:
 1. `scaleac_state.train` without S&P (`--no-shrink-perturb`, RAS on) on InvertedPendulum-v5 at
-   replay ratio 32 for --steps env steps: the critics' dormant ratio grows.
+   replay ratio 32 for --steps env steps, with 2 critics (ScaleAC's default is 10): the critics'
+   dormant ratio grows.
 2. From that agent, for each alpha: a copy, one S&P event on its critics and targets
    (`ScaleAC.shrink_perturb()` with `--shrink-perturb-networks critic`, Eq. 7), then --after-updates
    further gradient updates (`ScaleAC.update`) on the same replay, no new env steps, with the same
-   random numbers for every alpha; alpha = 1 is no event. The dormant ratio (Eq. 5, tau = 0.01) is
-   measured on one fixed replay sample throughout.
+   random numbers for every alpha; alpha = 1 is no event. On one fixed replay sample throughout:
+   - the critics' dormant ratio (Eq. 5, tau = 0.01, all hidden units of both critics pooled);
+   - the critics' distance to phi_0, ||phi - phi_0|| over all their parameters: Eq. (7) makes it
+     exactly alpha times what it was, which the output checks;
+   - the effective rank of the penultimate features (each critic's second hidden layer, 256 units,
+     on the 256-sample batch), srank_delta of Kumar et al. (2021) with delta = 0.01: the fewest
+     singular values that hold 99% of their sum, the mean over the critics.
+
+What it does not show: one small task, a frozen replay (no new data after the event, so no learning
+curve), 2 critics of ScaleAC's 10, and nothing about returns.
 """
 import argparse
 import contextlib
 import copy
 import io
 import json
+import multiprocessing
 import os
+import statistics
 import sys
 import tempfile
 from dataclasses import replace
@@ -30,6 +42,9 @@ import torch  # noqa: E402
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator  # noqa: E402
 
 import scaleac_state as sa  # noqa: E402
+
+SRANK_DELTA = 0.01  # Kumar et al. (2021)'s delta: the rank that keeps 1 - delta of the singular values' sum
+NUM_CRITICS = 2  # the demo's; ScaleAC's default is 10
 
 
 def trained(args, run_dir: str) -> dict:
@@ -50,62 +65,137 @@ def trained(args, run_dir: str) -> dict:
     return {**runs[-1].state, "args": runs[-1].args}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=4000, help="env steps of phase 1 (1000 of them random)")
-    parser.add_argument("--replay-ratio", type=int, default=32)
-    parser.add_argument("--alphas", type=float, nargs="+", default=[0.0, 0.5, 0.8, 1.0])
-    parser.add_argument("--after-updates", type=int, default=9600, help="updates after the event (300 env steps' worth)")
-    parser.add_argument("--every", type=int, default=800, help="updates between two measurements after the event")
-    parser.add_argument("--seed", type=int, default=1)
-    parser.add_argument("--out", help="figure path without extension (.png)")
-    args = parser.parse_args()
+def srank(features: torch.Tensor, delta: float = SRANK_DELTA) -> float:
+    """Effective rank of features [..., B, H]: min k with sum_{i<=k} sigma_i >= (1 - delta) sum_i sigma_i,
+    per leading index (one per critic), averaged."""
+    sigma = torch.linalg.svdvals(features.double())  # descending
+    share = sigma.cumsum(-1) / sigma.sum(-1, keepdim=True)
+    ranks = (share < 1.0 - delta).sum(-1) + 1  # the first k whose share reaches 1 - delta
+    return ranks.double().mean().item()
+
+
+def distance_to_initial(agent: "sa.ScaleAC") -> float:
+    """||phi - phi_0||: the critics' parameters against those they were built with, all tensors together."""
+    return torch.sqrt(sum(((p - p0).double() ** 2).sum() for p, p0 in
+                          zip(agent.qf.parameters(), agent.initial_params["qf"]))).item()
+
+
+@torch.no_grad()
+def measures(agent: "sa.ScaleAC", sample: dict, tau: float) -> dict:
+    penultimate = agent.qf.hidden_activations(sample["obs"], sample["actions"])[-1]  # [N, B, H]
+    return {"dormant": agent.dormant(sample, tau)["dormant/critic"], "distance": distance_to_initial(agent),
+            "srank": srank(penultimate)}
+
+
+def one_seed(job: dict) -> dict:
+    """Phase 1 and every alpha's event and updates for one seed; all readings, no printing."""
     torch.set_num_threads(1)
-    run = sa.Args(env_id="InvertedPendulum-v5", total_timesteps=args.steps, learning_starts=1000,
-                  replay_ratio=args.replay_ratio, num_critics=2, shrink_perturb=False, eval_interval=0,
-                  dormant_interval=500, progress_bar=False, checkpoint_interval=0, seed=args.seed)
+    seed, opts = job["seed"], job["opts"]
+    run = sa.Args(env_id="InvertedPendulum-v5", total_timesteps=opts["steps"], learning_starts=1000,
+                  replay_ratio=opts["replay_ratio"], num_critics=NUM_CRITICS, shrink_perturb=False,
+                  eval_interval=0, dormant_interval=500, progress_bar=False, checkpoint_interval=0, seed=seed)
     with tempfile.TemporaryDirectory() as work, contextlib.redirect_stdout(io.StringIO()):
         out = trained(run, os.path.join(work, "run"))
         logged = EventAccumulator(os.path.join(work, "run"), size_guidance={"scalars": 0})
         logged.Reload()
     tau, actor_interval = run.dormant_tau, out["args"].policy_update_interval  # 0.01; MuJoCo's 20
     sample = out["buffer"].sample(run.dormant_batch_size, torch.Generator().manual_seed(0))  # one for every reading
-    print(json.dumps({"phase 1": f"{args.steps} env steps at replay ratio {args.replay_ratio}, no S&P",
-                      "dormant/critic logged every 500 steps": {e.step: round(e.value, 4)
-                                                                for e in logged.Scalars("dormant/critic")},
-                      "dormant/critic on the fixed sample": round(out["agent"].dormant(sample, tau)["dormant/critic"],
-                                                                  4)}))
-    curves = {}
-    for alpha in args.alphas:
+    result = {"seed": seed, "dormant/critic logged": {e.step: round(e.value, 4) for e in logged.Scalars("dormant/critic")},
+              "alphas": {}}
+    for alpha in opts["alphas"]:
         agent = copy.deepcopy(out["agent"])
         agent.args = replace(agent.args, shrink_perturb_alpha=alpha, shrink_perturb_networks="critic")
-        before = agent.dormant(sample, tau)["dormant/critic"]
+        readings = {"before": measures(agent, sample, tau)}
         if alpha < 1.0:
             agent.shrink_perturb()  # Line 19, Eq. (7)
-        readings = [(0, agent.dormant(sample, tau)["dormant/critic"])]
-        torch.manual_seed(args.seed)  # the same minibatches and noise after every event
-        for n in range(1, args.after_updates + 1):
+        readings["right after"] = measures(agent, sample, tau)
+        torch.manual_seed(seed)  # the same minibatches and noise after every event
+        for n in range(1, opts["after_updates"] + 1):
             agent.update(out["buffer"], with_actor=n % actor_interval == 0)
-            if n % args.every == 0:
-                readings.append((n, agent.dormant(sample, tau)["dormant/critic"]))
-        curves[alpha] = readings
-        print(json.dumps({"alpha": alpha, "dormant/critic before": round(before, 4),
-                          "right after": round(readings[0][1], 4),
-                          "after updates": {n: round(v, 4) for n, v in readings[1:]}}))
+            if n % opts["every"] == 0:
+                readings[n] = measures(agent, sample, tau)
+        result["alphas"][alpha] = readings
+    return result
+
+
+def label(alpha: float) -> str:
+    return "no event" if alpha == 1.0 else f"alpha {alpha:g}"
+
+
+def summary_table(results: list, measure: str, digits: int) -> str:
+    """One row per alpha: the mean over seeds and [min, max] at every reading."""
+    points = list(results[0]["alphas"][next(iter(results[0]["alphas"]))])
+    head = "| alpha | " + " | ".join(str(p) for p in points) + " |"
+    rows = [head, "|" + "---|" * (len(points) + 1)]
+    for alpha in results[0]["alphas"]:
+        cells = []
+        for p in points:
+            values = [r["alphas"][alpha][p][measure] for r in results]
+            cells.append(f"{statistics.mean(values):.{digits}f} [{min(values):.{digits}f}, {max(values):.{digits}f}]")
+        rows.append(f"| {label(alpha)} | " + " | ".join(cells) + " |")
+    return "\n".join(rows)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=4000, help="env steps of phase 1 (1000 of them random)")
+    parser.add_argument("--replay-ratio", type=int, default=32)
+    parser.add_argument("--alphas", type=float, nargs="+", default=[0.8, 0.5, 0.0, 1.0], help="1 is no event")
+    parser.add_argument("--after-updates", type=int, default=1600, help="updates after the event")
+    parser.add_argument("--every", type=int, default=800, help="updates between two measurements after the event")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
+    parser.add_argument("--workers", type=int, default=1, help="seeds run at once, one torch thread each")
+    parser.add_argument("--out", help="figure path without extension (.png)")
+    args = parser.parse_args()
+    opts = {"steps": args.steps, "replay_ratio": args.replay_ratio, "alphas": args.alphas,
+            "after_updates": args.after_updates, "every": args.every}
+    jobs = [{"seed": seed, "opts": opts} for seed in args.seeds]
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            results = pool.map(one_seed, jobs)
+    else:
+        results = [one_seed(job) for job in jobs]
+    print(json.dumps({"phase 1": f"{args.steps} env steps at replay ratio {args.replay_ratio}, no S&P, "
+                                 f"{NUM_CRITICS} critics", "seeds": args.seeds}))
+    for r in results:
+        print(json.dumps({"seed": r["seed"], "dormant/critic logged every 500 steps": r["dormant/critic logged"]}))
+        for alpha, readings in r["alphas"].items():
+            print(json.dumps({"seed": r["seed"], "alpha": alpha,
+                              **{str(p): {k: round(v, 6 if k == "distance" else 4) for k, v in m.items()}
+                                 for p, m in readings.items()}}))
+    # Eq. (7) scales phi - phi_0 by alpha: the distance right after over the distance before is alpha
+    worst = max(abs(r["alphas"][a]["right after"]["distance"] / r["alphas"][a]["before"]["distance"] - a)
+                for r in results for a in r["alphas"])
+    print(f"\ndistance to phi_0 right after / before, largest |ratio - alpha| over seeds and alphas: {worst:.2e}")
+    for measure, name, digits in [("dormant", "critics' dormant ratio (tau 0.01)", 4),
+                                  ("srank", f"srank of the penultimate features (delta {SRANK_DELTA:g}), "
+                                            "mean over critics", 1),
+                                  ("distance", "||phi - phi_0||", 3)]:
+        print(f"\n{name}: mean over seeds {args.seeds} [min, max]; columns: before, right after, updates after")
+        print(summary_table(results, measure, digits))
     if args.out:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(6, 3.2), constrained_layout=True)
-        for alpha, readings in curves.items():
-            ax.plot([n for n, _ in readings], [v for _, v in readings], marker="o", ms=3,
-                    label="no event" if alpha == 1.0 else f"alpha = {alpha:g}")
-        ax.set_xlabel("gradient updates after the event (same replay, no new env steps)")
-        ax.set_ylabel(f"dormant/critic (tau = {tau:g})")
-        ax.set_title(f"one S&P event after {args.steps} env steps at replay ratio {args.replay_ratio}", fontsize=9)
-        ax.legend(fontsize=8)
+        fig, axes = plt.subplots(1, 3, figsize=(12, 3.4), constrained_layout=True)
+        points = [p for p in results[0]["alphas"][args.alphas[0]] if p != "before"]
+        x = [0 if p == "right after" else p for p in points]
+        for ax, (measure, ylabel) in zip(axes, [("dormant", "dormant/critic (tau = 0.01)"),
+                                                ("srank", f"srank (delta = {SRANK_DELTA:g})"),
+                                                ("distance", "||phi - phi_0||")]):
+            for alpha in args.alphas:
+                per_seed = [[r["alphas"][alpha][p][measure] for p in points] for r in results]
+                mean = [statistics.mean(col) for col in zip(*per_seed)]
+                line, = ax.plot(x, mean, marker="o", ms=3, label=label(alpha))
+                ax.fill_between(x, [min(c) for c in zip(*per_seed)], [max(c) for c in zip(*per_seed)],
+                                color=line.get_color(), alpha=0.15)
+            ax.set_xlabel("updates after the event (0: right after)")
+            ax.set_ylabel(ylabel)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"one S&P event after {args.steps} env steps at replay ratio {args.replay_ratio}, "
+                     f"{NUM_CRITICS} critics, seeds {args.seeds}: mean and min-max", fontsize=9)
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
         fig.savefig(f"{args.out}.png", dpi=110)
         print(f"wrote {args.out}.png")

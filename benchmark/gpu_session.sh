@@ -34,8 +34,9 @@
 # 4. benchmark/update_speed.py on CUDA, one row at a time: Humanoid at replay ratio 64 eager and with
 #    --cudagraphs (their ratio is the clean CUDA-graph speed-up) and the pixel row (logs/rates.json:
 #    sweep.py --cost --rates);
-# 5. with the time left: the user's command with --no-torch-deterministic, then the --compile rows
-#    (Hopper, Humanoid).
+# 5. with the time left: the user's command with --no-torch-deterministic, K = 1, 2, 4 Hopper runs at
+#    once on the GPU through MPS (benchmark/runs_per_gpu.py: the s of sweep.py --runs-per-gpu), then the
+#    --compile rows (Hopper, Humanoid).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=${OUT:-gpu_session_out}
@@ -229,6 +230,15 @@ left() { echo $(( SESSION_S - ($(date +%s) - START) )); }
 if [ "$DRY" != 1 ] && [ "$(left)" -gt 60 ]; then
     user_command --no-torch-deterministic 40
 fi
+if [ "$DRY" = 1 ]; then  # K runs at once on one device (sweep.py --runs-per-gpu K): the s of the README
+    stage 5_runs_per_gpu 60 python3 benchmark/runs_per_gpu.py --device cpu --ks 1 2 --steps 1020 --replay-ratio 1 \
+        --log-interval 10 --flags="--hidden-dim 32"
+elif [ "$(left)" -gt 60 ]; then
+    stage 5_runs_per_gpu "$(( $(left) < 90 ? $(left) : 90 ))" python3 benchmark/runs_per_gpu.py --device cuda \
+        --ks 1 2 4 --steps 1100 --log-interval 20 --mps
+fi
+grep -h '^{"K"' "$LOGS/5_runs_per_gpu.txt" 2>/dev/null | sed 's/^/  /' >> "$SUMMARY"
+bundle
 if [ "$DRY" != 1 ] && [ "$(left)" -gt 60 ]; then
     stage 5_compile "$(left)" python3 benchmark/update_speed.py --device cuda --windows 3 --window-updates 200 \
         --only compile

@@ -100,8 +100,8 @@ def one_seed(job: dict) -> dict:
         logged.Reload()
     tau, actor_interval = run.dormant_tau, out["args"].policy_update_interval  # 0.01; MuJoCo's 20
     sample = out["buffer"].sample(run.dormant_batch_size, torch.Generator().manual_seed(0))  # one for every reading
-    result = {"seed": seed, "dormant/critic logged": {e.step: round(e.value, 4) for e in logged.Scalars("dormant/critic")},
-              "alphas": {}}
+    result = {"seed": seed, "alphas": {},
+              "dormant/critic logged": {e.step: round(e.value, 4) for e in logged.Scalars("dormant/critic")}}
     for alpha in opts["alphas"]:
         agent = copy.deepcopy(out["agent"])
         agent.args = replace(agent.args, shrink_perturb_alpha=alpha, shrink_perturb_networks="critic")

@@ -42,13 +42,17 @@ end of its current env step and exits with 128 + the signal. The job is requeued
 job resumes the run from that step.
 """
 import argparse
+import contextlib
 import json
 import os
 import platform
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from typing import Optional
@@ -78,6 +82,7 @@ CHECKPOINT_WAIT_S = 300  # from SIGTERM to SIGKILL: a pixel checkpoint (replay i
 MAX_REQUEUES = 1000
 GPU_PEAK_TAG = "charts/gpu_peak_memory_gib"  # the scripts log it on CUDA
 FAILED_LOG_LINES = 15  # of a failed local run's log, printed with its name
+MPS_CONTROL = "nvidia-cuda-mps-control"  # CUDA MPS's daemon control, where a node has it (--runs-per-gpu)
 
 
 @dataclass
@@ -355,6 +360,16 @@ def cost_cells(cost: dict) -> tuple:
     return str(cost["runs"]), f"{cost['updates']:.3g}", hours(cost["hours"]), hours(cost["longest_hours"])
 
 
+def shared_cost_sentence(runs: int, k: int) -> str:
+    """What --runs-per-gpu K changes in the cost, and what it leaves to be measured."""
+    jobs = -(-runs // k)
+    return (f"with --runs-per-gpu {k}: {jobs} jobs of up to {k} runs instead of {runs}; the jobs' hours = the hours "
+            f"above x s / {k}, where s is how many times slower a run goes beside {k - 1} others on one GPU "
+            f"(benchmark/runs_per_gpu.py measures s; no GPU measurement is in this project yet). It pays where "
+            f"s < {k}, for runs that leave most of a GPU idle (small networks, replay ratios where the env step "
+            f"matters); each job needs {k} times a run's host and GPU memory")
+
+
 def cost_sentence(cost: dict) -> str:
     """The sentence each paper grid's `about` carries (tests/test_sweep_plot.py checks it is current)."""
     runs, updates, hours, longest = cost_cells(cost)
@@ -432,9 +447,16 @@ except ImportError:  # --dry-run needs no submitit
 
 
 class RunJob(Checkpointable):
-    def __init__(self, point: Point, out: str, threads: int):
-        self.point, self.out, self.threads = point, os.path.abspath(out), threads
+    def __init__(self, point: Point, out: str, threads: int, env: Optional[dict] = None):
+        self.point, self.out, self.threads, self.env = point, os.path.abspath(out), threads, env
         self.process: Optional[subprocess.Popen] = None
+
+    @property
+    def name(self) -> str:
+        return self.point.name
+
+    def failure_lines(self) -> tuple:  # how the job's log marks the end of a failed run's output (log_tail)
+        return (failure_line(self.point, self.point.script),)
 
     def __call__(self) -> str:
         run_dir = run_dir_of(self.out, self.point)
@@ -443,7 +465,7 @@ class RunJob(Checkpointable):
         os.makedirs(self.out, exist_ok=True)
         cmd = command(self.point, self.out, self.threads)
         commit = git_commit()  # the code the run starts with (a resumed run keeps its first commit)
-        self.process = subprocess.Popen(cmd, cwd=self.out)
+        self.process = subprocess.Popen(cmd, cwd=self.out, env={**os.environ, **self.env} if self.env else None)
         returncode, last = None, time.time()
         while returncode is None:  # wall_s grows while the run goes: a sweep killed with it keeps the time
             try:
@@ -463,19 +485,107 @@ class RunJob(Checkpointable):
         write_run_info(run_dir, self.point, cmd, 0.0, True, commit, **measured)  # scalars.csv now exists
         return f"{self.point.name}: done"
 
+    def stop(self) -> None:
+        """SIGTERM: the script checkpoints at the end of its current step and exits."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+
+    def wait_stopped(self, deadline: float) -> None:
+        if self.process is not None:
+            try:
+                self.process.wait(timeout=max(0.0, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+
     def checkpoint(self, *args, **kwargs):
         """submitit calls this before a pre-emption or time limit: the script checkpoints on
         SIGTERM at the end of its current step; the requeued job resumes it."""
-        if self.process is not None and self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout=CHECKPOINT_WAIT_S)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
+        self.stop()
+        self.wait_stopped(time.time() + CHECKPOINT_WAIT_S)
         return DelayedSubmission(RunJob(self.point, self.out, self.threads))
 
     def __getstate__(self):  # a running process does not travel with a requeued job
-        return {"point": self.point, "out": self.out, "threads": self.threads, "process": None}
+        return {"point": self.point, "out": self.out, "threads": self.threads, "env": self.env, "process": None}
+
+
+class SharedJob(Checkpointable):
+    """--runs-per-gpu k: k runs at once in one job, sharing its GPU (through a CUDA MPS daemon of the
+    job's own where the node has one) and its CPUs (each run gets `threads` torch threads)."""
+
+    def __init__(self, points: list, out: str, threads: int, mps: bool = True):
+        self.points, self.out, self.threads, self.mps = points, os.path.abspath(out), threads, mps
+        self.jobs: list = []
+
+    @property
+    def name(self) -> str:
+        return " + ".join(point.name for point in self.points)
+
+    def failure_lines(self) -> tuple:
+        return tuple(failure_line(point, point.script) for point in self.points)
+
+    def __call__(self) -> str:
+        outcomes = [None] * len(self.points)
+
+        def run(i: int) -> None:
+            try:
+                outcomes[i] = self.jobs[i]()
+            except Exception as error:  # noqa: BLE001 - raised below, after the other runs ended
+                outcomes[i] = error
+
+        with mps_daemon(self.mps) as env:
+            self.jobs = [RunJob(point, self.out, self.threads, env) for point in self.points]
+            threads = [threading.Thread(target=run, args=(i,)) for i in range(len(self.jobs))]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                while thread.is_alive():  # a timed join: submitit's signal handler runs in this thread meanwhile
+                    thread.join(timeout=1.0)
+        errors = [outcome for outcome in outcomes if isinstance(outcome, Exception)]
+        if errors:
+            raise RuntimeError("; ".join(map(str, errors))) from errors[0]
+        return "\n".join(outcomes)
+
+    def checkpoint(self, *args, **kwargs):
+        """All runs SIGTERMed at once (each checkpoints its step), then waited for; the requeue resumes them."""
+        for job in self.jobs:
+            job.stop()
+        deadline = time.time() + CHECKPOINT_WAIT_S
+        for job in self.jobs:
+            job.wait_stopped(deadline)
+        return DelayedSubmission(SharedJob(self.points, self.out, self.threads, self.mps))
+
+    def __getstate__(self):
+        return {"points": self.points, "out": self.out, "threads": self.threads, "mps": self.mps, "jobs": []}
+
+
+@contextlib.contextmanager
+def mps_daemon(wanted: bool):
+    """The environment a shared job's runs get: a CUDA MPS control daemon of the job's own (its pipe and
+    log folders private, so two jobs on one node never meet) where the node has one, stopped after.
+    Without it (none installed, or it fails to start) the runs share the GPU by time slices."""
+    control = shutil.which(MPS_CONTROL) if wanted else None
+    if control is None or "CUDA_MPS_PIPE_DIRECTORY" in os.environ:  # none here, or the cluster runs its own
+        yield {}
+        return
+    folder = tempfile.mkdtemp(prefix="scaleac-mps-")
+    env = {"CUDA_MPS_PIPE_DIRECTORY": os.path.join(folder, "pipe"),
+           "CUDA_MPS_LOG_DIRECTORY": os.path.join(folder, "log")}
+    for path in env.values():
+        os.makedirs(path)
+    started = subprocess.run([control, "-d"], env={**os.environ, **env}, capture_output=True, text=True)
+    if started.returncode != 0:
+        print(f"CUDA MPS not started ({MPS_CONTROL} -d exited with {started.returncode}: {started.stderr.strip()}); "
+              "the runs share the GPU by time slices", flush=True)
+        shutil.rmtree(folder, ignore_errors=True)
+        yield {}
+        return
+    print(f"CUDA MPS started for this job's runs (CUDA_MPS_PIPE_DIRECTORY={env['CUDA_MPS_PIPE_DIRECTORY']})",
+          flush=True)
+    try:
+        yield env
+    finally:
+        subprocess.run([control], input="quit\n", env={**os.environ, **env}, capture_output=True, text=True)
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def make_executor(args):
@@ -499,6 +609,15 @@ def make_executor(args):
     return executor
 
 
+def make_jobs(points: list, args) -> list:
+    """One job per run, or with --runs-per-gpu K one job per K consecutive runs (the seeds of a configuration,
+    which take about as long and as much memory as each other)."""
+    if args.runs_per_gpu == 1:
+        return [RunJob(point, args.out, args.threads) for point in points]
+    k = args.runs_per_gpu
+    return [SharedJob(points[i:i + k], args.out, args.threads, mps=not args.no_mps) for i in range(0, len(points), k)]
+
+
 def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
     """submitit's local executor starts every submitted job at once: submit at most `parallel`."""
     pending, running, failed = list(jobs), [], []
@@ -506,7 +625,7 @@ def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
         while pending and len(running) < parallel:
             job = pending.pop(0)
             running.append((job, executor.submit(job)))
-            print(f"started {job.point.name}", flush=True)
+            print(f"started {job.name}", flush=True)
         time.sleep(poll_s)
         for job, handle in list(running):
             if handle.done():
@@ -514,9 +633,9 @@ def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
                 try:
                     print(handle.result(), flush=True)
                 except Exception:  # the job's error: the end of the script's output, and where the log is
-                    failed.append(job.point.name)
-                    print(f"FAILED {job.point.name} (log: {handle.paths.stderr}); the end of its output:", flush=True)
-                    print(log_tail(handle.paths.stderr, until=failure_line(job.point, job.point.script)), flush=True)
+                    failed.append(job.name)
+                    print(f"FAILED {job.name} (log: {handle.paths.stderr}); the end of its output:", flush=True)
+                    print(log_tail(handle.paths.stderr, until=job.failure_lines()), flush=True)
     return failed
 
 
@@ -525,9 +644,9 @@ def failure_line(point: Point, script: str, returncode: Optional[int] = None) ->
     return f"{point.name}: {os.path.basename(script)} exited with " + ("" if returncode is None else str(returncode))
 
 
-def log_tail(path, until: str, lines: int = FAILED_LOG_LINES) -> str:
-    """The last lines of a job's log before the line starting with `until` (the script's traceback or
-    error message, without the executor's own traceback after it), indented."""
+def log_tail(path, until: tuple, lines: int = FAILED_LOG_LINES) -> str:
+    """The last lines of a job's log up to the last line starting with one of `until` (the script's
+    traceback or error message, without the executor's own traceback after it), indented."""
     try:
         with open(path, errors="replace") as f:
             log = f.read().splitlines()
@@ -559,7 +678,14 @@ def parse_args(argv=None):
     parser.add_argument("--parallel", type=int, help="runs at once (local; default: this machine's cores) / the job "
                                                      "array's parallelism (Slurm; default: no limit)")
     parser.add_argument("--threads", type=int, default=None,
-                        help="--num-threads of each run (default: 1 locally, --cpus on Slurm; 0 = torch's default)")
+                        help="--num-threads of each run (default: 1 locally, on Slurm --cpus / --runs-per-gpu; "
+                             "0 = torch's default)")
+    parser.add_argument("--runs-per-gpu", type=int, default=1, metavar="K",
+                        help="K runs at once in each job, sharing its GPU and its CPUs (consecutive grid points: "
+                             "the seeds of one configuration); --mem-gb is the job's, for all K")
+    parser.add_argument("--no-mps", action="store_true", help="with --runs-per-gpu: no CUDA MPS daemon (by default "
+                                                               "each job starts its own where the node has "
+                                                               f"{MPS_CONTROL})")
     parser.add_argument("--partition", help="Slurm partition")
     parser.add_argument("--account", help="Slurm account (sbatch --account)")
     parser.add_argument("--qos", help="Slurm quality of service (sbatch --qos)")
@@ -594,12 +720,16 @@ def parse_args(argv=None):
         grid["variants"] = dict(v.split("=", 1) for v in args.variant)
     if not grid.get("methods") and not grid.get("parts"):
         parser.error(f"--methods (or a --grid file): give at least one of {', '.join(METHODS)}")
-    if args.parallel is None and args.executor == "local":
-        args.parallel = max(1, os.cpu_count() or 1)
+    if args.runs_per_gpu < 1:
+        parser.error(f"--runs-per-gpu must be an integer >= 1 (got {args.runs_per_gpu})")
+    if args.executor == "slurm" and args.cpus < args.runs_per_gpu:
+        parser.error(f"--cpus {args.cpus} is fewer than --runs-per-gpu {args.runs_per_gpu}: each run needs a CPU")
+    if args.parallel is None and args.executor == "local":  # jobs at once: one core per run
+        args.parallel = max(1, (os.cpu_count() or 1) // args.runs_per_gpu)
     if args.parallel is not None and args.parallel < 1:
         parser.error("--parallel must be an integer >= 1")
     if args.threads is None:
-        args.threads = 1 if args.executor == "local" else args.cpus
+        args.threads = 1 if args.executor == "local" else args.cpus // args.runs_per_gpu
     return args, grid
 
 
@@ -633,6 +763,8 @@ def main(argv=None) -> int:
             print(f"the grid: {cost_sentence(total)}")
             for note in total["approximations"]:
                 print(f"an approximation: {note}")
+            if args.runs_per_gpu > 1:
+                print(shared_cost_sentence(len(points), args.runs_per_gpu))
         except ValueError as error:
             sys.exit(f"error: {error}")
         return 0
@@ -642,15 +774,17 @@ def main(argv=None) -> int:
                 resolved_run(point)
         except ValueError as error:
             sys.exit(f"error: {error}")
+        jobs = {id(point): i for i, job in enumerate(make_jobs(points, args)) for point in getattr(job, "points", [])}
         for point in points:
             state = "finished, skipped" if is_finished(run_dir_of(args.out, point)) else "to run"
-            print(f"# {point.name} ({state})")
+            job = f", job {jobs[id(point)] + 1} of {max(jobs.values()) + 1}" if jobs else ""
+            print(f"# {point.name} ({state}{job})")
             print(f"(cd {shlex.quote(args.out)} && {shlex.join(command(point, args.out, args.threads))})")
         return 0
     os.makedirs(args.out, exist_ok=True)
     todo = [p for p in points if not is_finished(run_dir_of(args.out, p))]
     print(f"{len(points)} runs in the grid, {len(points) - len(todo)} finished before, {len(todo)} to run", flush=True)
-    jobs = [RunJob(p, args.out, args.threads) for p in todo]
+    jobs = make_jobs(todo, args)
     if not jobs:
         return 0
     try:
@@ -663,7 +797,9 @@ def main(argv=None) -> int:
             print(f"{len(failed)} runs failed: {', '.join(failed)}; run the same command again to retry them")
         return 1 if failed else 0
     handles = executor.submit_array(jobs)
-    print(f"submitted a job array of {len(handles)}: {handles[0].job_id.split('_')[0]} (logs: {args.out}/submitit)")
+    shared = f", {args.runs_per_gpu} runs in each" if args.runs_per_gpu > 1 else ""
+    print(f"submitted a job array of {len(handles)}{shared}: {handles[0].job_id.split('_')[0]} "
+          f"(logs: {args.out}/submitit)")
     return 0
 
 

@@ -127,9 +127,12 @@ def test_bad_grid_is_refused_in_one_line(tmp_path):
 
 
 @pytest.mark.slow
-def test_local_sweep_runs_exports_and_skips_what_finished(tmp_path):
+@pytest.mark.parametrize("runs_per_gpu", [1, 2])
+def test_local_sweep_runs_exports_and_skips_what_finished(tmp_path, runs_per_gpu):
+    """Each run its own job, or (--runs-per-gpu 2) both in one job through submitit's local executor."""
     argv = ["--methods", "sac", "scaleac-no-sp", "--env-ids", "Hopper-v5", "--replay-ratios", "2", "--seeds", "3",
-            "--flags", TINY, "--out", str(tmp_path), "--parallel", "2"]
+            "--flags", TINY, "--out", str(tmp_path), "--parallel", str(2 // runs_per_gpu),
+            "--runs-per-gpu", str(runs_per_gpu)]
     result = run_sweep(*argv)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "2 to run" in result.stdout
@@ -700,3 +703,130 @@ def test_run_json_keeps_the_gpu_peak_memory_a_run_logged(tmp_path):
                 writer.add_scalar(sweep.GPU_PEAK_TAG, value, step)
         measured = sweep.export_scalars(str(tmp_path / name))
         assert measured == ({"gpu_peak_memory_gib": 2.25} if peaks else {})
+
+
+# ------------------------------------------------------------------------------------------
+# --runs-per-gpu: K runs in one job, sharing its GPU (CUDA MPS) and its CPUs
+# ------------------------------------------------------------------------------------------
+STAND_IN_RUN = ("import json, os, sys, time; start = time.time(); time.sleep(1.0); "
+                "json.dump({{'pipe': os.environ.get('CUDA_MPS_PIPE_DIRECTORY'), 'threads': {threads}, "
+                "'start': start, 'end': time.time()}}, open({path!r}, 'w')); sys.exit({code})")
+
+
+def _fake_mps_control(tmp_path, monkeypatch, exit_code=0):
+    """A stand-in nvidia-cuda-mps-control that logs each call: its arguments, its stdin, its pipe folder."""
+    fake_bin = tmp_path / "bin"
+    fake_bin.mkdir()
+    log = tmp_path / "mps.log"
+    tool = fake_bin / sweep.MPS_CONTROL
+    tool.write_text(f'#!/bin/sh\nif [ "$1" = "-d" ]; then echo "start $CUDA_MPS_PIPE_DIRECTORY" >> {log}; '
+                    f'exit {exit_code}; fi\nread line; echo "$line $CUDA_MPS_PIPE_DIRECTORY" >> {log}\n')
+    tool.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.delenv("CUDA_MPS_PIPE_DIRECTORY", raising=False)
+    return log
+
+
+def _stand_in_runs(tmp_path, monkeypatch, codes: dict):
+    monkeypatch.setattr(sweep, "command", lambda point, out, threads: [sys.executable, "-c", STAND_IN_RUN.format(
+        threads=threads, path=str(tmp_path / f"s{point.seed}.json"), code=codes.get(point.seed, 0))])
+    monkeypatch.setattr(sweep, "export_scalars", lambda run_dir: {})  # the stand-ins log no scalars
+
+
+def test_runs_per_gpu_puts_k_runs_at_once_in_one_job_with_its_own_mps_daemon(tmp_path, monkeypatch):
+    mps_log = _fake_mps_control(tmp_path, monkeypatch)
+    _stand_in_runs(tmp_path, monkeypatch, {})
+    args, grid = sweep.parse_args(["--methods", "sac", "--env-ids", "Hopper-v5", "--replay-ratios", "1", "--seeds",
+                                   "1", "2", "3", "--executor", "slurm", "--cpus", "4", "--runs-per-gpu", "2",
+                                   "--out", str(tmp_path / "out")])
+    jobs = sweep.make_jobs(sweep.expand_grid(grid), args)
+    assert [[p.seed for p in job.points] for job in jobs] == [[1, 2], [3]]  # consecutive seeds, the rest alone
+    assert jobs[0]().splitlines() == ["sac__Hopper-v5__rr1__s1: done", "sac__Hopper-v5__rr1__s2: done"]
+    runs = [json.loads((tmp_path / f"s{seed}.json").read_text()) for seed in (1, 2)]
+    assert all(run["threads"] == 2 for run in runs)  # --cpus 4 split between the 2 runs
+    assert runs[0]["start"] < runs[1]["end"] and runs[1]["start"] < runs[0]["end"]  # at once, not one after the other
+    calls = mps_log.read_text().splitlines()
+    pipe = runs[0]["pipe"]
+    assert pipe and runs[1]["pipe"] == pipe and calls == [f"start {pipe}", f"quit {pipe}"]  # started, then stopped
+    assert not os.path.exists(pipe)
+    for flags in (["--no-mps"], []):  # turned off, or no daemon on the node: the runs go on without MPS
+        if not flags:
+            monkeypatch.setenv("PATH", os.environ["PATH"].split(os.pathsep, 1)[1])
+        args, _ = sweep.parse_args(["--methods", "sac", "--runs-per-gpu", "2", *flags, "--out", str(tmp_path / "o")])
+        sweep.make_jobs(sweep.expand_grid(grid), args)[0]()
+        assert json.loads((tmp_path / "s1.json").read_text())["pipe"] is None
+    assert len(mps_log.read_text().splitlines()) == 2
+
+
+def test_a_daemon_that_fails_to_start_leaves_the_runs_without_mps(tmp_path, monkeypatch, capsys):
+    _fake_mps_control(tmp_path, monkeypatch, exit_code=1)
+    _stand_in_runs(tmp_path, monkeypatch, {})
+    points = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1, 2]})
+    sweep.SharedJob(points, str(tmp_path / "out"), 1)()
+    assert "CUDA MPS not started" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s1.json").read_text())["pipe"] is None
+
+
+def test_a_failed_run_of_a_shared_job_fails_the_job_after_the_others_end(tmp_path, monkeypatch):
+    _stand_in_runs(tmp_path, monkeypatch, {1: 3})
+    points = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1, 2]})
+    job = sweep.SharedJob(points, str(tmp_path / "out"), 1, mps=False)
+    with pytest.raises(RuntimeError, match=r"^sac__Hopper-v5__rr1__s1: -c exited with 3$"):  # -c: the stand-in
+        job()
+    assert (tmp_path / "s2.json").exists()  # the other run ended on its own
+    assert json.loads((tmp_path / "out" / "runs" / points[1].name / "run.json").read_text())["finished"]
+    assert job.failure_lines() == tuple(sweep.failure_line(p, "sac_rr.py") for p in points)
+
+
+def test_a_shared_job_checkpoints_all_its_runs_and_requeues_them_together(tmp_path, monkeypatch):
+    """On pre-emption submitit calls checkpoint(): every run gets SIGTERM at once (each checkpoints its
+    step), and the requeued job holds the same runs."""
+    stopped_by_sigterm = ("import signal, sys, time; signal.signal(signal.SIGTERM, lambda *a: sys.exit(143)); "
+                          "time.sleep(60)")
+    monkeypatch.setattr(sweep, "command", lambda point, out, threads: [sys.executable, "-c", stopped_by_sigterm])
+    points = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1, 2]})
+    job = sweep.SharedJob(points, str(tmp_path), 1, mps=False)
+    outcome = []
+    thread = threading.Thread(target=lambda: outcome.append(_capture(job)))
+    thread.start()
+    deadline = time.time() + 60
+    while time.time() < deadline and not (len(job.jobs) == 2 and all(j.process for j in job.jobs)):
+        time.sleep(0.01)
+    time.sleep(0.5)  # the stand-ins have set their handlers
+    requeued = job.checkpoint()
+    thread.join(timeout=60)
+    assert outcome[0].splitlines() == [f"{p.name}: stopped by signal 15; a requeue or the next sweep resumes it"
+                                       for p in points]
+    again = __import__("pickle").loads(__import__("pickle").dumps(requeued)).function
+    assert isinstance(again, sweep.SharedJob) and [p.name for p in again.points] == [p.name for p in points]
+    assert again.jobs == [] and again.threads == 1 and again.mps is False
+
+
+def test_runs_per_gpu_on_slurm_is_an_array_of_shared_jobs(tmp_path, monkeypatch):
+    fake_bin = tmp_path / "bin"
+    fake_bin.mkdir()
+    (fake_bin / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (fake_bin / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted.sh\necho "Submitted batch job 4242"\n')
+    for tool in ("srun", "sbatch"):
+        (fake_bin / tool).chmod(0o755)
+    monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
+    argv = ["--methods", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "20", "--seeds", "1", "2", "3", "4",
+            "5", "--executor", "slurm", "--gpus", "1", "--cpus", "8", "--runs-per-gpu", "4",
+            "--out", str(tmp_path / "out")]
+    assert sweep.main(argv) == 0
+    assert "#SBATCH --array=0-1" in (tmp_path / "submitted.sh").read_text()  # 5 runs, 2 jobs
+    pickles = list((tmp_path / "out" / "submitit").rglob("*submitted.pkl"))
+    jobs = sorted((__import__("pickle").load(open(p, "rb")).function for p in pickles), key=lambda j: -len(j.points))
+    assert [[p.seed for p in job.points] for job in jobs] == [[1, 2, 3, 4], [5]]
+    assert all(job.threads == 2 and job.mps for job in jobs)
+    result = run_sweep(*argv[:-2], "--cpus", "2", "--dry-run", "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and "--cpus 2 is fewer than --runs-per-gpu 4: each run needs a CPU" in result.stderr
+
+
+def test_the_cost_with_runs_per_gpu_says_what_it_leaves_to_measure():
+    result = run_sweep("--methods", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "20", "--seeds", "1", "2",
+                       "3", "--cost", "--runs-per-gpu", "2")
+    assert result.returncode == 0, result.stderr
+    last = result.stdout.splitlines()[-1]
+    assert last.startswith("with --runs-per-gpu 2: 2 jobs of up to 2 runs instead of 3;")
+    assert "benchmark/runs_per_gpu.py measures s" in last and "2 times a run's host and GPU memory" in last

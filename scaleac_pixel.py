@@ -45,8 +45,9 @@ MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + t
 # DrQ-v2's difficulty classes (cfgs/task/{easy,medium,hard}.yaml): humanoid is hard, these are easy, the rest medium
 DRQV2_EASY_TASKS = {"cartpole-balance", "cartpole-balance_sparse", "cartpole-swingup", "ball_in_cup-catch",
                     "finger-spin", "hopper-stand", "pendulum-swingup", "walker-stand", "walker-walk"}
-# each class's exploration-noise schedule linear(1.0, 0.1, duration), duration in agent steps
+# each class's exploration-noise schedule linear(1.0, 0.1, duration), duration in agent steps; its run length
 STD_SCHEDULE_STEPS = {"easy": 100_000, "medium": 500_000, "hard": 2_000_000}
+TRAIN_FRAMES = {"easy": 1_100_000, "medium": 3_100_000, "hard": 30_100_000}  # num_train_frames
 # DrQ-v2's per-task overrides (cfgs/task/<task>.yaml); humanoid's lr and feature_dim are set by domain below
 DRQV2_TASK_OVERRIDES = {
     "walker-stand": {"n_step": 1, "batch_size": 512},
@@ -63,8 +64,9 @@ class Args:
     # Algorithm 2 (what ScaleAC adds to DrQ-v2)
     env_id: str = "hopper-hop"
     """a DeepMind Control task as domain-task (hopper-hop, walker-stand, reacher-hard, ...)"""
-    total_timesteps: int = 250_000
-    """total environment (agent) steps; frames = steps x action repeat (250k steps = 500k frames)"""
+    total_timesteps: Optional[int] = None
+    """total environment (agent) steps; frames = steps x action repeat (None: DrQ-v2's frames for the task's
+    difficulty, easy 1.1M, medium 3.1M, hard 30.1M, over the action repeat: 550k, 1.55M, 15.05M steps)"""
     replay_ratio: float = 8.0
     """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
     policy_update_interval: int = 1
@@ -198,6 +200,7 @@ def task_defaults(args: Args) -> Args:
     humanoid = args.env_id.split("-", 1)[0] == "humanoid"
     task = {"n_step": 3, "batch_size": 256, "buffer_size": 1_000_000, **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
     return replace(args, std_schedule_steps=args.std_schedule_steps or STD_SCHEDULE_STEPS[difficulty(args.env_id)],
+                   total_timesteps=args.total_timesteps or TRAIN_FRAMES[difficulty(args.env_id)] // args.action_repeat,
                    lr=args.lr or (8e-5 if humanoid else 1e-4),
                    feature_dim=args.feature_dim or (100 if humanoid else 50),
                    **{name: getattr(args, name) or task[name] for name in task})
@@ -1040,9 +1043,9 @@ def validate_args(args: Args) -> Args:
     require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
             "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
     resolved = task_defaults(args)  # what the flags mean together, with the task defaults resolved
-    require(args.learning_starts < args.total_timesteps, "--learning-starts",
-            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made", args.learning_starts)
-    capacity = min(resolved.buffer_size, args.total_timesteps)
+    require(args.learning_starts < resolved.total_timesteps, "--learning-starts", f"smaller than --total-timesteps "
+            f"({resolved.total_timesteps}), or no update is ever made", args.learning_starts)
+    capacity = min(resolved.buffer_size, resolved.total_timesteps)
     require(resolved.batch_size <= capacity, "--batch-size",
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", resolved.batch_size)
     return resolved
@@ -1405,8 +1408,9 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
     (a flag newer than the checkpoint takes this run's value), and a run shorter than the checkpoint's
     (its smaller replay capacity would drop transitions, and the final save would keep the loss)."""
     step, stored = checkpoint["run"]["global_step"], checkpoint["args"]
-    require(args.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step ({step})",
-            args.total_timesteps)
+    # None: the task's length, as the checkpoint's run resolved it (the other flags must agree), so >= step
+    require(args.total_timesteps is None or args.total_timesteps >= step, "--total-timesteps",
+            f"at least the checkpoint's global_step ({step})", args.total_timesteps)
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:

@@ -49,8 +49,9 @@ class Args:
     # Algorithm 1
     env_id: str = "Hopper-v5"
     """a Gymnasium MuJoCo id (Hopper-v5, Humanoid-v5, ...) or a DeepMind Control task as domain-task (dog-run)"""
-    total_timesteps: int = 1_000_000
-    """total environment steps"""
+    total_timesteps: Optional[int] = None
+    """total environment steps (None: the task's in the paper's codebases: REDQ's Hopper 125k, HalfCheetah 400k,
+    other MuJoCo tasks 300k; SR-SAC's 1M on DMC)"""
     replay_ratio: int = 64
     """N_RR: critic updates per env step (Line 5; an integer; fractional ratios: scaleac_pixel.py)"""
     policy_update_interval: Optional[int] = None
@@ -167,6 +168,8 @@ class Args:
 # ---------------------------------------------------------------------------------------------
 # REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
+# run lengths in env steps: REDQ's (MBPO's epochs of 1,000 steps), 300k elsewhere on MuJoCo, SR-SAC's 1M on DMC
+MBPO_TIMESTEPS, MUJOCO_TIMESTEPS, DMC_TIMESTEPS = {"Hopper": 125_000, "HalfCheetah": 400_000}, 300_000, 1_000_000
 
 
 def is_dmc(env_id: str) -> bool:  # once the input checks passed, an id is a Gymnasium one or a DMC task
@@ -179,6 +182,8 @@ def suite_defaults(args: Args) -> Args:
     dmc = is_dmc(args.env_id)
     return replace(
         args,
+        total_timesteps=args.total_timesteps or (DMC_TIMESTEPS if dmc else MBPO_TIMESTEPS.get(
+            args.env_id.split("-v")[0], MUJOCO_TIMESTEPS)),
         learning_starts=args.learning_starts if args.learning_starts is not None else (10_000 if dmc else 5000),
         policy_update_interval=args.policy_update_interval or (1 if dmc else 20),
         shrink_perturb_networks=args.shrink_perturb_networks if args.shrink_perturb_networks != "auto" else (
@@ -804,10 +809,10 @@ def validate_args(args: Args) -> Args:
     require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
     check_env_id(args.env_id)
     resolved = suite_defaults(args)  # what the flags mean together, with the suite defaults resolved
-    require(resolved.learning_starts < args.total_timesteps, "--learning-starts",
-            f"smaller than --total-timesteps ({args.total_timesteps}), or no update is ever made",
+    require(resolved.learning_starts < resolved.total_timesteps, "--learning-starts",
+            f"smaller than --total-timesteps ({resolved.total_timesteps}), or no update is ever made",
             resolved.learning_starts)
-    capacity = min(args.buffer_size, args.total_timesteps)
+    capacity = min(args.buffer_size, resolved.total_timesteps)
     require(args.batch_size <= capacity, "--batch-size",
             f"at most the replay capacity, min(--buffer-size, --total-timesteps) = {capacity}", args.batch_size)
     return resolved
@@ -1158,8 +1163,9 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
     (a flag newer than the checkpoint takes this run's value), and a run shorter than the checkpoint's
     (its smaller replay capacity would drop transitions, and the final save would keep the loss)."""
     step, stored = checkpoint["run"]["global_step"], checkpoint["args"]
-    require(args.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step ({step})",
-            args.total_timesteps)
+    # None: the task's length, as the checkpoint's run resolved it (the other flags must agree), so >= step
+    require(args.total_timesteps is None or args.total_timesteps >= step, "--total-timesteps",
+            f"at least the checkpoint's global_step ({step})", args.total_timesteps)
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:

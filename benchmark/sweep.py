@@ -292,9 +292,9 @@ def resolve(point: Point) -> dict:
         raise ValueError(f"{point.name}: {error}") from None
     if point.script == "scaleac_pixel.py":
         ratio = args.adaptive_rr_high if args.adaptive_rr else args.replay_ratio
-        return {"learning_steps": args.total_timesteps - args.learning_starts, "replay_ratio": ratio,
+        return {"learning_steps": resolved.total_timesteps - args.learning_starts, "replay_ratio": ratio,
                 "policy_update_interval": 1, "batch_size": resolved.batch_size}
-    return {"learning_steps": args.total_timesteps - resolved.learning_starts, "replay_ratio": args.replay_ratio,
+    return {"learning_steps": resolved.total_timesteps - resolved.learning_starts, "replay_ratio": args.replay_ratio,
             "policy_update_interval": resolved.policy_update_interval, "batch_size": resolved.batch_size}
 
 

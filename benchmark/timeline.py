@@ -3,7 +3,8 @@ the scripts' own schedules (no training): docs/learn.md's timeline figure.
 
     python benchmark/timeline.py --out docs/figures/timeline
 
-MuJoCo (Hopper-v5, 300k env steps) and DMC (humanoid-run, 1M): S&P as `scaleac_state.train` fires
+MuJoCo (Humanoid-v5, the README's main command) and DMC (humanoid-run), each over the run length
+`--total-timesteps` resolves to for it (`suite_defaults`: 300k and 1M): S&P as `scaleac_state.train` fires
 it (every `--shrink-perturb-interval` env steps, t mod T_R = 0), SR-SAC's resets as `sac_rr.train`
 decides them (`sac_rr.reset_is_due` at replay ratio 128 with `--reset-interval 2560000`, the
 suite's learning starts from `sac_rr.suite_defaults`), the random warm-up shaded.
@@ -18,8 +19,12 @@ sys.path.insert(0, ROOT)
 import sac_rr  # noqa: E402
 import scaleac_state  # noqa: E402
 
-SUITES = {"MuJoCo (Hopper-v5)": ("Hopper-v5", 300_000), "DMC (humanoid-run)": ("humanoid-run", 1_000_000)}
+SUITES = {"MuJoCo (Humanoid-v5)": "Humanoid-v5", "DMC (humanoid-run)": "humanoid-run"}
 SR_SAC = dict(replay_ratio=128, reset_interval=2_560_000)  # the paper's SR-SAC (README's presets)
+
+
+def run_length(env_id: str) -> int:  # the task's --total-timesteps when the flag is not given
+    return scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id)).total_timesteps
 
 
 def shrink_perturb_steps(env_id: str, total: int) -> list:
@@ -55,7 +60,8 @@ def main() -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(len(SUITES), 1, figsize=(10, 3.2), constrained_layout=True)
-    for ax, (title, (env_id, total)) in zip(axes, SUITES.items()):
+    for ax, (title, env_id) in zip(axes, SUITES.items()):
+        total = run_length(env_id)
         learning_starts = scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id)).learning_starts
         events = shrink_perturb_steps(env_id, total)
         resets = sr_sac_reset_steps(env_id, total)

@@ -284,20 +284,27 @@ def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monk
     with open(os.path.join(ROOT, "docs", "learn.md")) as f:
         text = " ".join(f.read().split())
     said = []
-    for env_id, total in timeline.SUITES.values():
+    for env_id in timeline.SUITES.values():
+        total = timeline.run_length(env_id)
         events = timeline.shrink_perturb_steps(env_id, total)
         learning_starts = sa.suite_defaults(sa.Args(env_id=env_id)).learning_starts
         trained_events = [t for t in events if t > learning_starts]
         resets = timeline.sr_sac_reset_steps(env_id, total)
         said.append((len(events), len(trained_events), learning_starts, resets))
-    (hopper_events, hopper_trained, hopper_start, hopper_resets), (dmc_events, dmc_trained, dmc_start, dmc_resets) = said
-    assert (f"{hopper_events} S&P events, {hopper_trained} after the {hopper_start:,} random steps, and SR-SAC "
-            f"resets at {hopper_resets[0] // 1000}k, {hopper_resets[1] // 1000}k, ..., {hopper_resets[-1] // 1000}k "
-            f"({len(hopper_resets)})") in text
+    (mujoco_events, mujoco_trained, mujoco_start, mujoco_resets), (dmc_events, dmc_trained, dmc_start, dmc_resets) = said
+    assert (f"{mujoco_events} S&P events, {mujoco_trained} after the {mujoco_start:,} random steps, and SR-SAC "
+            f"resets at {mujoco_resets[0] // 1000}k, {mujoco_resets[1] // 1000}k, ..., {mujoco_resets[-1] // 1000}k "
+            f"({len(mujoco_resets)})") in text
     assert (f"{dmc_events} events, {dmc_trained} after the {dmc_start:,} random steps, and {len(dmc_resets)} resets "
             f"from {dmc_resets[0] // 1000}k to {dmc_resets[-1] // 1000}k") in text
-    assert f"S&P fires at every multiple of 2,000: {hopper_events} events" in text
-    assert f"so {hopper_trained} act on trained critics" in text
+    assert f"S&P fires at every multiple of 2,000: {mujoco_events} events" in text
+    lengths = {env_id: sa.suite_defaults(sa.Args(env_id=env_id)).total_timesteps // 1000 for env_id in
+               ("Humanoid-v5", "Walker2d-v5", "Ant-v5", "Hopper-v5")}
+    assert set(list(lengths.values())[:3]) == {timeline.run_length("Humanoid-v5") // 1000}
+    assert (f"(Humanoid-v5 for {lengths['Humanoid-v5']}k env steps, the length `--total-timesteps` resolves to when "
+            f"it is not given, as on Walker2d-v5 and Ant-v5; Hopper-v5's is {lengths['Hopper-v5']}k") in text
+    assert f"It prints: MuJoCo (Humanoid-v5, {lengths['Humanoid-v5']}k env steps)" in text
+    assert f"so {mujoco_trained} act on trained critics" in text
 
     args = sa.suite_defaults(sa.Args(env_id="Hopper-v5"))
     rr, batch, interval = args.replay_ratio, args.batch_size, args.shrink_perturb_interval

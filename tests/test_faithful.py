@@ -5,6 +5,7 @@ import dataclasses
 import itertools
 import math
 import os
+import signal
 import sys
 
 import gymnasium as gym
@@ -385,6 +386,50 @@ def test_drqv2_task_overrides_and_difficulty():
     assert (humanoid.lr, humanoid.feature_dim, px.difficulty("humanoid-walk")) == (8e-5, 100, "hard")
     given = px.task_defaults(px.Args(env_id="walker-stand", n_step=3, batch_size=64))
     assert (given.n_step, given.batch_size) == (3, 64)
+
+
+def _grid_lengths(name: str) -> dict:  # a paper grid's explicit --total-timesteps per task
+    import json
+
+    with open(os.path.join(ROOT, "benchmark", "sweeps", name)) as f:
+        return {env: int(flags.split()[-1]) for env, flags in json.load(f)["env_flags"].items()}
+
+
+@pytest.mark.parametrize("module", [sac_rr, sa], ids=["sac_rr", "scaleac_state"])
+def test_the_run_length_is_the_tasks_in_the_papers_codebases(module, tmp_path, monkeypatch):
+    """--total-timesteps not given: REDQ's lengths on MuJoCo (mbpo_epoches x 1000; 300k, the paper's MuJoCo
+    length, where REDQ has none), SR-SAC's 1M on DMC, as the paper grids give them; a given flag wins; the
+    length and the replay it sizes are in config.json."""
+    lengths = {env: module.suite_defaults(module.Args(env_id=env)).total_timesteps for env in
+               ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedPendulum-v5",
+                "dog-run", "humanoid-run")}
+    assert lengths == {"Hopper-v5": 125_000, "HalfCheetah-v5": 400_000, "Walker2d-v5": 300_000, "Ant-v5": 300_000,
+                       "Humanoid-v5": 300_000, "InvertedPendulum-v5": 300_000, "dog-run": 1_000_000,
+                       "humanoid-run": 1_000_000}
+    assert all(lengths[env] == steps for env, steps in _grid_lengths("paper_fig2.json").items())
+    assert module.suite_defaults(module.Args(env_id="Hopper-v5", total_timesteps=5000)).total_timesteps == 5000
+    monkeypatch.chdir(tmp_path)
+    with module.Run(module.Args(env_id="InvertedPendulum-v5", progress_bar=False), str(tmp_path / "run")) as run:
+        assert run.args.total_timesteps == 300_000 and run.flags.total_timesteps is None
+        run.stop = signal.SIGINT  # leave without the final checkpoint
+    import json
+
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["flags"]["total_timesteps"] is None and config["resolved"]["total_timesteps"] == 300_000
+    assert config["replay_capacity"] == 300_000  # min(--buffer-size 1M, the run's length)
+
+
+def test_the_pixel_run_length_is_drqv2s_frames_for_the_tasks_difficulty():
+    """DrQ-v2's num_train_frames (easy 1.1M, medium 3.1M, hard 30.1M) over the action repeat, as the Figure 7
+    grid gives them; a given flag wins."""
+    steps = {env: px.task_defaults(px.Args(env_id=env)).total_timesteps for env in
+             ("walker-stand", "reacher-hard", "hopper-hop", "humanoid-run")}
+    assert steps == {"walker-stand": 550_000, "reacher-hard": 1_550_000, "hopper-hop": 1_550_000,
+                     "humanoid-run": 15_050_000}
+    assert _grid_lengths("paper_fig7.json") == {env: steps[env] for env in ("walker-stand", "reacher-hard",
+                                                                               "hopper-hop")}
+    assert px.task_defaults(px.Args(env_id="walker-stand", action_repeat=4)).total_timesteps == 275_000
+    assert px.task_defaults(px.Args(env_id="walker-stand", total_timesteps=60)).total_timesteps == 60
 
 
 def test_the_update_step_samples_the_resolved_batch_size(monkeypatch):

@@ -44,7 +44,7 @@ def cases():
     yield "scaleac_pixel", dict(frame_stack=0), "--frame-stack"
     # None from Python where the field is not Optional (it used to be a TypeError deep inside the run)
     for name in SCRIPTS:
-        yield name, dict(total_timesteps=None), "--total-timesteps"
+        yield name, dict(replay_ratio=None), "--replay-ratio"
         yield name, dict(env_id=None), "--env-id"
         yield name, dict(seed=None), "--seed"
         yield name, dict(torch_deterministic=None), "--torch-deterministic"
@@ -65,6 +65,7 @@ def test_the_defaults_pass(script):
     # None where the field is Optional means the suite's or the task's default
     optional = dict(n_step=None, lr=None) if script == "scaleac_pixel" else dict(learning_starts=None, total_timesteps=6000)
     module.validate_args(make_args(**optional))
+    module.validate_args(make_args(total_timesteps=None))  # the task's length
 
 
 @pytest.mark.parametrize("script", list(SCRIPTS))

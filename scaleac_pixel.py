@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from collections import deque
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -894,7 +895,6 @@ class PixelDMCEnv(gym.Env):
     frame [3, 84, 84]. Actions in [-1, 1], rescaled to the task's bounds. A time-limit end
     (discount 1) is a truncation; an end with discount 0 is a termination."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 25}
 
     def __init__(self, domain: str, task: str, seed: int, action_repeat: int, camera_id: int,
                  max_episode_steps: Optional[int] = None, size: int = FRAME_SIZE):
@@ -905,7 +905,8 @@ class PixelDMCEnv(gym.Env):
             self._env = suite.load(domain, task, task_kwargs={
                 **task_kwargs, "time_limit": max_episode_steps * action_repeat * self._env.control_timestep()})
         self.action_repeat, self.camera_id, self.size = action_repeat, camera_id, size
-        self.render_mode = "rgb_array"
+        self.render_mode = "rgb_array"  # one frame per agent step: a video plays at the task's own speed
+        self.metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / (action_repeat * self._env.control_timestep())}
         self.observation_space = gym.spaces.Box(0, 255, (3, size, size), np.uint8)
         act = self._env.action_spec()
         self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
@@ -1054,7 +1055,6 @@ def validate_args(args: Args) -> Args:
 # -- The run: all that train() uses of the harness ---------------------------------------------
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, Ctrl-C, Slurm's time-limit warning
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
-VIDEO_FPS = 30  # playback rate of the evaluation videos
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoints before it have no number
 
@@ -1092,14 +1092,19 @@ class Run:
         from torch.utils.tensorboard import SummaryWriter
         defaults_used = {"difficulty": difficulty(self.args.env_id),
                     **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
+        # the W&B run: an id of its own from the run's first start, the checkpoint's on --resume, so another run
+        # of the same name (a trial grid in another folder) never appends to it; grouped by method
+        self.wandb_id = (self.checkpoint or {}).get("wandb_id") or uuid.uuid4().hex[:12]
         if self.args.track:
             import wandb
-            name = os.path.basename(self.dir)
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
-                       config={**vars(self.flags), **defaults_used}, name=name, id=name, resume="allow", save_code=True)
+                       config={**vars(self.flags), **defaults_used}, name=os.path.basename(self.dir), id=self.wandb_id,
+                       resume="allow" if self.checkpoint else "never", group=self.args.exp_name, save_code=True,
+                       tags=[self.args.exp_name, self.args.env_id, f"rr{self.args.replay_ratio:g}"])
+            wandb.define_metric("videos/*", step_metric="global_step")  # a video at the env step it shows
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
-        ran = {"replay_capacity": min(self.args.buffer_size, 2 * self.args.total_timesteps + 2), **machine(self.device)}
+        ran = {"wandb_id": self.wandb_id, "replay_capacity": min(self.args.buffer_size, 2 * self.args.total_timesteps + 2), **machine(self.device)}
         write_config(self.dir, self.flags, defaults_used, self.last_save, ran)
         if self.last_save is None:  # the hyperparameters with the suite defaults actually used
             table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in defaults_used.items()}}
@@ -1183,13 +1188,11 @@ class Run:
             self.say(f"global_step={step}, eval/episodic_return={values['eval/episodic_return']:.1f}, "
                      f"eval_episodes={self.args.eval_episodes}, SPS={self.sps(step):g}", with_bar=True)
         if video:
-            from moviepy import ImageSequenceClip
             path = os.path.join("videos", os.path.basename(self.dir), f"eval_{step}.mp4")
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            ImageSequenceClip(video, fps=VIDEO_FPS).write_videofile(path, logger=None)
+            write_video(video, path, self.envs[1].metadata["render_fps"])
             if self.args.track:
                 import wandb
-                wandb.log({"videos/eval": wandb.Video(path, format="mp4")}, commit=False)  # with the next TB step
+                wandb.log({"videos/eval": wandb.Video(path, format="mp4"), "global_step": step})
 
     def after_updates(self, stats: dict, charts: dict) -> None:
         """After an agent step's updates (`stats`: the last update's, of an earlier step when this one made
@@ -1243,7 +1246,8 @@ class Run:
         self.writer.flush()
         self.by_frame[:] = [event for event in self.by_frame if event[1] > step]  # those a resume would purge
         save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(self.flags), **saved,
-                         "rng": rng, "by_frame": self.by_frame, "run": asdict(self.progress)}, self.path)
+                         "rng": rng, "by_frame": self.by_frame, "run": asdict(self.progress),
+                         "wandb_id": self.wandb_id}, self.path)
         self.last_save = step
         self.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
@@ -1381,23 +1385,23 @@ def save_checkpoint(state: dict, path: str) -> None:
                               "the previous checkpoint, if any, is intact") from None
 
 
-def load_checkpoint(path: str, script: str, device) -> dict:
+def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> dict:
     """torch.load(weights_only=True): tensors and plain data only, so a crafted file cannot run code.
-    `path` is the file or the run directory holding it."""
+    `path` is the file or the run directory holding it (`flag`: how the user gave it, for the messages)."""
     path = os.path.join(path, CHECKPOINT_NAME) if os.path.isdir(path) else path
     if not os.path.isfile(path):
-        raise CheckpointError(f"--resume {path!r}: no checkpoint there (a file, or a run directory holding "
+        raise CheckpointError(f"{flag} {path!r}: no checkpoint there (a file, or a run directory holding "
                               f"{CHECKPOINT_NAME})")
     try:
         state = torch.load(path, map_location=device, weights_only=True, mmap=True)  # read as it is used
     except Exception as error:  # an unpickler refusal, a truncated file, ...
         why = (str(error).strip().splitlines() or [""])[0][:200]
-        raise CheckpointError(f"--resume {path!r}: not a loadable checkpoint (refused or damaged: {why})") from None
+        raise CheckpointError(f"{flag} {path!r}: not a loadable checkpoint (refused or damaged: {why})") from None
     found = state.get("script") if isinstance(state, dict) else type(state).__name__
     if found != script:
-        raise CheckpointError(f"--resume {path!r}: written by {found}.py, not {script}.py")
+        raise CheckpointError(f"{flag} {path!r}: written by {found}.py, not {script}.py (give it to {found}.py)")
     if state.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"--resume {path!r}: checkpoint format {state.get('format', 1)}, written by {script}.py "
+        raise CheckpointError(f"{flag} {path!r}: checkpoint format {state.get('format', 1)}, written by {script}.py "
                               f"before 2026-12-24 (docs/changelog.md); this version reads format {CHECKPOINT_FORMAT}: "
                               "finish that run with the version that wrote it")
     return {**state, "path": path}
@@ -1501,16 +1505,66 @@ def updates_on_the_heap(device):
 
 
 # -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
+def write_video(frames: list, path: str, fps: float) -> None:
+    """Frames (H x W x 3, uint8) as an mp4 playing at `fps`: the env's own rate (its `render_fps`)."""
+    from moviepy import ImageSequenceClip
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    ImageSequenceClip(frames, fps=fps).write_videofile(path, logger=None)
+
+
 def write_model_file(agent, args: Args, path: str) -> None:
-    """The final encoder, actor and critic alone (no buffer, no optimizer): small, for evaluation or video."""
+    """The final encoder, actor and critic alone (no buffer, no optimizer), with the run's Args (every default
+    resolved), its commit and versions: small, for `evaluate` (below), a video or your own code."""
     obs_shape = (agent.encoder.convs[0].in_channels, FRAME_SIZE, FRAME_SIZE)
-    save_checkpoint({"script": SCRIPT, "obs_shape": list(obs_shape), "act_dim": agent.actor.fc_mu.out_features,
-                     "args": vars(args), **{name: module.state_dict() for name, module in agent.networks().items()}},
-                    path)
+    save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args), "commit": git_commit(),
+                     "torch": str(torch.__version__), **machine(agent.device), "obs_shape": list(obs_shape),
+                     "act_dim": agent.actor.fc_mu.out_features,
+                     **{name: module.state_dict() for name, module in agent.networks().items()}}, path)
+
+
+@dataclass
+class EvaluateArgs:
+    """A saved agent's returns: `python scaleac_pixel.py evaluate PATH`, its mean action on its run's task."""
+    path: tyro.conf.Positional[str]
+    """a --save-model file ({exp_name}.model), a checkpoint.pt, or the run directory holding one"""
+    episodes: int = 10
+    """evaluation episodes"""
+    seed: int = 0
+    """the episodes' seeds: seed, seed + 1, ..."""
+    capture_video: bool = False
+    """also write the first episode's 84x84 frames to videos/evaluate/{the file's run directory}.mp4"""
+
+
+def evaluate_saved(opts: EvaluateArgs) -> list:
+    """The agent rebuilt from the Args the file keeps (a checkpoint's flags resolved as its run's were), run
+    for --episodes with its mean action; prints the returns as one JSON line and returns them."""
+    require(opts.episodes >= 1, "--episodes", "an integer >= 1", opts.episodes)
+    saved = load_checkpoint(opts.path, SCRIPT, "cpu", flag="PATH")  # a model file or a checkpoint: same checks
+    known = vars(Args())
+    args = replace(task_defaults(Args(**{k: v for k, v in saved["args"].items() if k in known})),
+                   eval_episodes=opts.episodes)
+    env = make_env(args, opts.seed)
+    agent = VisualScaleAC((3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE), env.action_space.shape[0], args,
+                          torch.device("cpu"))
+    for name, network in agent.networks().items():
+        network.load_state_dict((saved["agent"] if "agent" in saved else saved)[name])
+    frames = [] if opts.capture_video else None
+    returns = evaluate(agent, env, args, opts.seed, frames)
+    print(json.dumps({"path": saved["path"], "env_id": args.env_id, "episodes": opts.episodes, "seed": opts.seed,
+                      "mean_return": float(np.mean(returns)), "returns": returns}))
+    if frames:
+        video = os.path.join("videos", "evaluate", f"{os.path.basename(os.path.dirname(saved['path']))}.mp4")
+        write_video(frames, video, env.metadata["render_fps"])
+        print(f"video: {video}")
+    env.close()
+    return returns
 
 
 if __name__ == "__main__":
     try:
+        if sys.argv[1:2] == ["evaluate"]:  # a saved agent's returns (EvaluateArgs), not a training run
+            evaluate_saved(tyro.cli(EvaluateArgs, args=sys.argv[2:], prog=f"{SCRIPT}.py evaluate"))
+            sys.exit(0)
         stopped_by = train(parse_args(sys.argv[1:]))
     except (FlagError, CheckpointError, NonFiniteError, RenderingError) as error:  # ours: one line, not a traceback
         sys.exit(f"error: {error}")

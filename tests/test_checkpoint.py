@@ -17,7 +17,7 @@ import torch
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import checkpoints_doc_snippet, read_scalars, trained
+from conftest import ROOT, checkpoints_doc_snippet, read_scalars, trained
 
 COMMON = ["--env-id", "Hopper-v5", "--learning-starts", "200", "--max-episode-steps", "40", "--checkpoint-interval",
           "100", "--hidden-dim", "32", "--batch-size", "32", "--replay-ratio", "4", "--eval-interval", "700",
@@ -437,6 +437,51 @@ def test_a_pixel_model_file_loads_with_the_documented_code(tmp_path, rendering):
             assert torch.equal(p, q), name
     args = px.Args(**{**vars(agent.args), "eval_episodes": 1})
     assert np.isfinite(px.evaluate(agent, px.make_env(args, 0), args, seed=0)[0])
+
+
+@pytest.mark.parametrize("name", ["sac_rr", "scaleac_state", "scaleac_pixel"])
+def test_evaluate_runs_a_model_file_or_a_checkpoint_as_the_run_evaluated_it(name, tmp_path, monkeypatch, rendering):
+    """`python <script>.py evaluate PATH`: the model file and the checkpoint give the returns the run's own
+    last evaluation logged (same seeds: the actor is the trained one, rebuilt from the Args the file keeps);
+    a model file keeps the resolved Args, the commit and the versions; --capture-video plays at the env's rate;
+    another script's file is refused naming the script to use."""
+    module = {"sac_rr": sac_rr, "scaleac_state": sa, "scaleac_pixel": px}[name]
+    monkeypatch.chdir(tmp_path)
+    if module is px:
+        args = pixel_args(total_timesteps=40, eval_interval=40, eval_episodes=2, save_model=True, exp_name="saved")
+    else:
+        values = dict(env_id="Hopper-v5", total_timesteps=230, learning_starts=200, batch_size=16, hidden_dim=16,
+                      replay_ratio=2, eval_interval=230, eval_episodes=2, dormant_interval=0, progress_bar=False,
+                      max_episode_steps=30, save_model=True, exp_name="saved")
+        args = sac_rr.Args(**values) if module is sac_rr else sa.Args(**values, num_critics=3)
+    out = trained(module, args, run_dir=str(tmp_path / "run"))
+    last_eval = read_scalars(out["run_dir"])["eval/episodic_return"][-1]
+    assert last_eval[0] == args.total_timesteps
+    seed = str(args.seed + module.EVAL_SEED_OFFSET + args.total_timesteps)  # the run's last evaluation's episodes
+    model = os.path.join(out["run_dir"], "saved.model")
+    said = []
+    for path, video in [(model, []), (out["run_dir"], ["--capture-video"])]:
+        result = subprocess.run([sys.executable, os.path.join(ROOT, f"{name}.py"), "evaluate", path, "--episodes", "2",
+                                 "--seed", seed, *video], capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stderr
+        said.append(json.loads(result.stdout.splitlines()[0]))
+    assert said[0]["returns"] == said[1]["returns"] and len(said[0]["returns"]) == 2
+    assert said[0]["mean_return"] == pytest.approx(last_eval[1], rel=1e-6)  # TensorBoard keeps float32
+    saved = torch.load(model, weights_only=True)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["args"] == json.loads(json.dumps(out["resolved"])) and saved["commit"] == config["commit"]
+    assert {k: saved[k] for k in ("torch", "python", "numpy", "gymnasium", "mujoco", "dm_control")} == {
+        k: config[k] for k in ("torch", "python", "numpy", "gymnasium", "mujoco", "dm_control")}
+    from moviepy import VideoFileClip
+
+    env = px.make_env(out["args"], 0) if module is px else module.make_env(args.env_id, 0)
+    with VideoFileClip(str(tmp_path / "videos" / "evaluate" / "run.mp4")) as clip:
+        assert clip.fps == pytest.approx(env.metadata["render_fps"], rel=0.01)  # Hopper 125; cartpole, repeat 2: 50
+    other = "scaleac_state" if module is sac_rr else "sac_rr"
+    result = subprocess.run([sys.executable, os.path.join(ROOT, f"{other}.py"), "evaluate", model], capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 1
+    assert result.stderr.strip() == f"error: PATH {model!r}: written by {name}.py, not {other}.py (give it to {name}.py)"
 
 
 def test_checkpoint_size_per_transition(tmp_path):

@@ -19,11 +19,12 @@ SHARED = {
     **{name: ALL for name in ["uniform_indices", "dormant_ratios", "zero_optimizer_state_"]},
     # the appendix
     **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id", "Run",
-                                "keep_freed_cpu_memory", "CudaGraphed", "make_update_step", "write_model_file"]},
+                                "keep_freed_cpu_memory", "CudaGraphed", "make_update_step", "write_model_file",
+                                "EvaluateArgs", "evaluate_saved"]},
     **{name: ALL for name in ["new_run_dir", "check_run_dir", "seed_everything", "CheckpointError", "NonFiniteError",
                               "save_checkpoint", "load_checkpoint", "check_resume_flags", "with_run_optimizer_flags",
                               "non_finite", "parse_args", "check_flag_rules", "FlagError", "require", "write_config",
-                              "machine", "git_commit"]},
+                              "machine", "git_commit", "write_video"]},
 }
 
 

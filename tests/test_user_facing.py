@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 import sac_rr
 import scaleac_pixel as px
@@ -162,9 +163,14 @@ def test_a_failed_start_leaves_no_run_directory(script, tmp_path, monkeypatch):
 @pytest.mark.slow
 def test_capture_video_records_the_first_episode_of_each_evaluation_and_uploads_it(tmp_path, monkeypatch,
                                                                                     rendering):
-    """--capture-video: one video per evaluation, of its first episode only, named by the env step;
-    with --track each is handed to W&B (a stand-in wandb module records the calls)."""
+    """--capture-video: one video per evaluation, of its first episode only, named by the env step, playing
+    at the env's rate; with --track each goes to W&B at its env step (`global_step`, the videos' step metric),
+    in the W&B run the run's first start made (its id in config.json and the checkpoint: a resume goes on in
+    it, another run never appends to it), grouped and tagged by method, env and replay ratio (a stand-in
+    wandb module records the calls)."""
+    import dataclasses
     import importlib.machinery
+    import json
     import types
 
     from moviepy import VideoFileClip
@@ -172,20 +178,36 @@ def test_capture_video_records_the_first_episode_of_each_evaluation_and_uploads_
     calls = []
     fake = types.ModuleType("wandb")
     fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
-    fake.init = lambda **kwargs: calls.append(("init", kwargs["name"]))
+    fake.init = lambda **kwargs: calls.append(("init", kwargs))
+    fake.define_metric = lambda name, step_metric: calls.append(("define_metric", name, step_metric))
     fake.Video = lambda path, format: ("Video", path, format)
     fake.log = lambda values, commit=True: calls.append(("log", values, commit))
     monkeypatch.setitem(sys.modules, "wandb", fake)
     episode_steps = 20
-    out = trained(sac_rr, sac_args(total_timesteps=300, learning_starts=250, eval_interval=150, eval_episodes=2,
-                                max_episode_steps=episode_steps, capture_video=True, track=True))
+    args = sac_args(total_timesteps=300, learning_starts=250, eval_interval=150, eval_episodes=2, exp_name="sac",
+                    max_episode_steps=episode_steps, capture_video=True, track=True)
+    out = trained(sac_rr, args)
     run_name = os.path.basename(out["run_dir"])
     videos = sorted((tmp_path / "videos" / run_name).iterdir())
     assert [v.name for v in videos] == ["eval_150.mp4", "eval_300.mp4"]
-    with VideoFileClip(str(videos[0])) as clip:  # one episode of at most 20 steps at 30 fps, not both
-        assert 0 < clip.duration <= episode_steps / sac_rr.VIDEO_FPS + 0.1
-    uploads = [values["videos/eval"] for kind, *rest in calls if kind == "log" for values in rest[:1]]
-    assert uploads == [("Video", os.path.join("videos", run_name, f"eval_{step}.mp4"), "mp4") for step in (150, 300)]
+    fps = sac_rr.make_env("Hopper-v5", 0).metadata["render_fps"]
+    with VideoFileClip(str(videos[0])) as clip:  # one episode of at most 20 steps at Hopper's 125 fps, not both
+        assert clip.fps == pytest.approx(fps, rel=0.01) and 0 < clip.duration <= episode_steps / fps + 0.05
+    wandb_id = json.loads((tmp_path / out["run_dir"] / "config.json").read_text())["wandb_id"]
+    assert torch.load(out["checkpoint_path"], weights_only=True)["wandb_id"] == wandb_id
+    init = calls[0][1]
+    assert (init["id"], init["resume"], init["name"], init["group"]) == (wandb_id, "never", run_name, "sac")
+    assert init["tags"] == ["sac", "Hopper-v5", "rr1"] and init["sync_tensorboard"]
+    assert calls[1] == ("define_metric", "videos/*", "global_step")
+    uploads = [call[1:] for call in calls if call[0] == "log"]
+    assert uploads == [({"videos/eval": ("Video", os.path.join("videos", run_name, f"eval_{step}.mp4"), "mp4"),
+                         "global_step": step}, True) for step in (150, 300)]  # each its own row at its step
+    calls.clear()
+    trained(sac_rr, dataclasses.replace(args, resume=out["run_dir"], total_timesteps=450))
+    assert (calls[0][1]["id"], calls[0][1]["resume"]) == (wandb_id, "allow")  # the same W&B run goes on
+    calls.clear()
+    trained(sac_rr, dataclasses.replace(args, run_name=run_name), run_dir=str(tmp_path / "elsewhere" / run_name))
+    assert calls[0][1]["name"] == run_name and calls[0][1]["id"] != wandb_id  # same name, another W&B run
 
 
 @pytest.mark.slow
@@ -203,3 +225,23 @@ def test_a_resumed_capture_video_run_still_renders(tmp_path, monkeypatch, script
     assert result.returncode == 0, result.stderr[-2000:]
     videos = sorted(path.name for path in (tmp_path / "videos" / os.path.basename(out["run_dir"])).iterdir())
     assert videos == ["eval_240.mp4", "eval_480.mp4"]
+
+
+def test_a_tracked_pixel_run_has_its_own_wandb_run_grouped_by_method(tmp_path, monkeypatch, rendering):
+    """The pixel script's W&B run as the state scripts' (the test above): an id of its own in config.json and
+    the checkpoint, never appending to another run, grouped and tagged by method, env and replay ratio."""
+    import importlib.machinery
+    import json
+    import types
+
+    calls = []
+    fake = types.ModuleType("wandb")
+    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
+    fake.init = lambda **kwargs: calls.append(kwargs)
+    fake.define_metric = lambda name, step_metric: None
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    out = trained(px, pixel_args(track=True, exp_name="drqv2", replay_ratio=0.5))
+    wandb_id = json.loads((tmp_path / out["run_dir"] / "config.json").read_text())["wandb_id"]
+    assert torch.load(out["checkpoint_path"], weights_only=True)["wandb_id"] == wandb_id
+    assert (calls[0]["id"], calls[0]["resume"], calls[0]["group"]) == (wandb_id, "never", "drqv2")
+    assert calls[0]["tags"] == ["drqv2", out["args"].env_id, "rr0.5"]

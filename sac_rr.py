@@ -851,7 +851,8 @@ class Run:
             wandb.define_metric("videos/*", step_metric="global_step")  # a video at the env step it shows
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
-        ran = {"wandb_id": self.wandb_id, "replay_capacity": min(self.args.buffer_size, self.args.total_timesteps), **machine(self.device)}
+        ran = {"wandb_id": self.wandb_id, "replay_capacity": min(self.args.buffer_size, self.args.total_timesteps),
+               **machine(self.device)}
         write_config(self.dir, self.flags, defaults_used, self.last_save, ran)
         if self.last_save is None:  # the hyperparameters with the suite defaults actually used
             table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in defaults_used.items()}}

@@ -906,7 +906,8 @@ class PixelDMCEnv(gym.Env):
                 **task_kwargs, "time_limit": max_episode_steps * action_repeat * self._env.control_timestep()})
         self.action_repeat, self.camera_id, self.size = action_repeat, camera_id, size
         self.render_mode = "rgb_array"  # one frame per agent step: a video plays at the task's own speed
-        self.metadata = {"render_modes": ["rgb_array"], "render_fps": 1 / (action_repeat * self._env.control_timestep())}
+        self.metadata = {"render_modes": ["rgb_array"],
+                         "render_fps": 1 / (action_repeat * self._env.control_timestep())}
         self.observation_space = gym.spaces.Box(0, 255, (3, size, size), np.uint8)
         act = self._env.action_spec()
         self._act_low, self._act_high = act.minimum.astype(np.float64), act.maximum.astype(np.float64)
@@ -1104,7 +1105,8 @@ class Run:
             wandb.define_metric("videos/*", step_metric="global_step")  # a video at the env step it shows
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
-        ran = {"wandb_id": self.wandb_id, "replay_capacity": min(self.args.buffer_size, 2 * self.args.total_timesteps + 2), **machine(self.device)}
+        ran = {"wandb_id": self.wandb_id,
+               "replay_capacity": min(self.args.buffer_size, 2 * self.args.total_timesteps + 2), **machine(self.device)}
         write_config(self.dir, self.flags, defaults_used, self.last_save, ran)
         if self.last_save is None:  # the hyperparameters with the suite defaults actually used
             table = {**vars(self.flags), **{f"resolved_{k}": v for k, v in defaults_used.items()}}

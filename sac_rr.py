@@ -48,11 +48,12 @@ class Args:
     """SAC at any replay ratio, SR-SAC's full resets and the dormant-neuron metric (docs/sac_rr.md)."""
 
     # SAC and its replay ratio
+    method: Optional[Literal["sac", "sac-critic-rr", "sr-sac"]] = None
+    """one of the paper's methods (METHODS, below): its flags become the defaults, a flag typed still wins"""
     env_id: str = "Hopper-v5"
     """a Gymnasium MuJoCo id (Hopper-v5, Walker2d-v5, ...) or a DeepMind Control task as domain-task (walker-walk)"""
     total_timesteps: Optional[int] = None
-    """total environment steps (None: the task's in the paper's codebases: REDQ's Hopper 125k, HalfCheetah 400k,
-    other MuJoCo tasks 300k; SR-SAC's 1M on DMC)"""
+    """env steps (None: the task's as REDQ, SR-SAC ran it: Hopper 125k, HalfCheetah 400k, MuJoCo 300k, DMC 1M)"""
     replay_ratio: int = 1
     """critic updates per env step once learning has started (an integer; fractional ratios: scaleac_pixel.py)"""
     policy_update_interval: int = 1
@@ -146,6 +147,16 @@ class Args:
     def __post_init__(self):  # Shimmy's and CleanRL's spelling of a DMC task: dm_control/hopper-hop-v0 is hopper-hop
         if str(self.env_id).startswith("dm_control/") and self.env_id.endswith("-v0"):
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
+
+
+# The paper's methods this script runs, by name (--method): the flags each sets, the README's table
+METHODS = {"sac": {}, "sac-critic-rr": dict(policy_update_interval=20),  # Figure 1: the critic's ratio raised
+           "sr-sac": dict(replay_ratio=128, reset_interval=2_560_000)}
+# CleanRL's names for what this script names as the paper does: refused with the flag to use
+OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed with --no-autotune: CleanRL's "
+                              "--alpha 0.2 --no-autotune is --init-temperature 0.2 --no-autotune)",
+                   "--tau": "the target step is the paper's rho, target <- rho * target + (1 - rho) * online "
+                            "(CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -729,9 +740,16 @@ def check_env_id(env_id: str) -> None:
 
 
 def parse_args(argv: list) -> Args:
-    """tyro reads the flags (its message names one it cannot read). With --resume the checkpoint's
-    flags are the defaults, so a flag typed now overrides one (and check_resume_flags judges it)."""
+    """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
+    --method's flags, and with --resume the checkpoint's, are the defaults, so a flag typed now overrides
+    one (and on resume check_resume_flags judges it)."""
+    for name in (typed.split("=", 1)[0] for typed in argv):
+        if name in OTHER_SPELLINGS:
+            raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
     args = tyro.cli(Args, args=argv)
+    if args.method:  # a preset: its flags as the defaults, its name as the run's --exp-name unless one is given
+        args = tyro.cli(Args, args=argv, default=Args(**{"exp_name": args.method, **METHODS[args.method],
+                                                          "method": args.method}))
     if args.resume:
         stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
         args = tyro.cli(Args, args=argv, default=Args(**{k: v for k, v in stored.items() if k in vars(args)}))

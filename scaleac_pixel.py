@@ -63,11 +63,12 @@ class Args:
     """Visual ScaleAC (Algorithm 2) on DrQ-v2, DrQ-v2 itself and Adaptive RR (docs/scaleac_pixel.md)."""
 
     # Algorithm 2 (what ScaleAC adds to DrQ-v2)
+    method: Optional[Literal["visual-scaleac", "drqv2", "adaptive-rr"]] = None
+    """one of the paper's methods (METHODS, below): its flags become the defaults, a flag typed still wins"""
     env_id: str = "hopper-hop"
     """a DeepMind Control task as domain-task (hopper-hop, walker-stand, reacher-hard, ...)"""
     total_timesteps: Optional[int] = None
-    """total environment (agent) steps; frames = steps x action repeat (None: DrQ-v2's frames for the task's
-    difficulty, easy 1.1M, medium 3.1M, hard 30.1M, over the action repeat: 550k, 1.55M, 15.05M steps)"""
+    """agent steps, frames / action repeat (None: DrQ-v2's frames for the task: easy 1.1M, medium 3.1M, hard 30.1M)"""
     replay_ratio: float = 8.0
     """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
     policy_update_interval: int = 1
@@ -186,6 +187,17 @@ class Args:
     def __post_init__(self):  # Shimmy's and CleanRL's spelling of a DMC task: dm_control/hopper-hop-v0 is hopper-hop
         if str(self.env_id).startswith("dm_control/") and self.env_id.endswith("-v0"):
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
+
+
+# The paper's methods this script runs, by name (--method): the flags each sets, the README's table
+METHODS = {"visual-scaleac": {},
+           "drqv2": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min"),
+           "adaptive-rr": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min", adaptive_rr=True)}
+# names other codebases use for what this script names otherwise: refused with the flag to use
+OTHER_SPELLINGS = {"--alpha": "DrQ-v2 has no temperature; the paper's alpha, Shrink & Perturb's share kept, is "
+                              "--shrink-perturb-alpha",
+                   "--rho": "the target step keeps DrQ-v2's name, --tau: target <- (1 - tau) * target + tau * "
+                            "online (the paper's rho 0.99 is --tau 0.01)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -979,9 +991,16 @@ def dmc_task(env_id: str) -> Optional[tuple]:
 
 
 def parse_args(argv: list) -> Args:
-    """tyro reads the flags (its message names one it cannot read). With --resume the checkpoint's
-    flags are the defaults, so a flag typed now overrides one (and check_resume_flags judges it)."""
+    """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
+    --method's flags, and with --resume the checkpoint's, are the defaults, so a flag typed now overrides
+    one (and on resume check_resume_flags judges it)."""
+    for name in (typed.split("=", 1)[0] for typed in argv):
+        if name in OTHER_SPELLINGS:
+            raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
     args = tyro.cli(Args, args=argv)
+    if args.method:  # a preset: its flags as the defaults, its name as the run's --exp-name unless one is given
+        args = tyro.cli(Args, args=argv, default=Args(**{"exp_name": args.method, **METHODS[args.method],
+                                                          "method": args.method}))
     if args.resume:
         stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
         args = tyro.cli(Args, args=argv, default=Args(**{k: v for k, v in stored.items() if k in vars(args)}))

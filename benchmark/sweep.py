@@ -59,20 +59,12 @@ from typing import Optional
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# method name -> (script, flags): each baseline exactly as the README's table of presets gives it
-METHODS = {
-    "sac": ("sac_rr.py", []),
-    "sac-critic-rr": ("sac_rr.py", ["--policy-update-interval", "20"]),  # Figure 1: critic RR as Chen et al.
-    "sr-sac": ("sac_rr.py", ["--reset-interval", "2560000"]),
-    "redq": ("scaleac_state.py", ["--policy-update-interval", "20", "--no-shrink-perturb", "--no-amplitude-scaling"]),
-    "scaleac": ("scaleac_state.py", []),
-    "scaleac-no-sp": ("scaleac_state.py", ["--no-shrink-perturb"]),
-    "scaleac-no-ras": ("scaleac_state.py", ["--no-amplitude-scaling"]),
-    "visual-scaleac": ("scaleac_pixel.py", []),
-    "drqv2": ("scaleac_pixel.py", ["--num-critics", "2", "--no-shrink-perturb", "--actor-q", "min"]),
-    "adaptive-rr": ("scaleac_pixel.py", ["--num-critics", "2", "--no-shrink-perturb", "--actor-q", "min",
-                                         "--adaptive-rr"]),
-}
+# method name -> (script, flags): each method is its script's --method preset (the scripts' METHODS tables,
+# the README's table; tests/test_sweep_plot.py checks these names are the scripts' own)
+METHODS = {name: (script, ["--method", name]) for script, names in [
+    ("sac_rr.py", ["sac", "sac-critic-rr", "sr-sac"]),
+    ("scaleac_state.py", ["redq", "scaleac", "scaleac-no-sp", "scaleac-no-ras"]),
+    ("scaleac_pixel.py", ["visual-scaleac", "drqv2", "adaptive-rr"])] for name in names}
 CHECKPOINT_NAME = "checkpoint.pt"
 SCALARS_NAME, RUN_INFO_NAME = "scalars.csv", "run.json"
 RUN_INFO_INTERVAL_S = 60.0  # how often a running job adds its wall time to run.json
@@ -184,7 +176,7 @@ def without_default_variant(point: Point) -> Point:
 
 CONFIGURATIONS = {}  # configuration()'s answers by script and flags: every seed of a point parses the same
 # how a run is run or named, not what it computes (a run made before --exp-name named the method is the same run)
-RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume", "exp_name")
+RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume", "exp_name", "method")  # method: its flags are compared
 
 
 def configuration(point: Point) -> dict:

@@ -104,14 +104,19 @@ def test_each_run_is_named_by_its_method_and_an_earlier_run_of_it_still_counts(t
         argv = point.argv(1)
         assert argv[argv.index("--exp-name") + 1] == point.method
         assert sweep.load_script(point.script).parse_args(argv).exp_name == point.method
-    point = points[1]
-    run_dir = tmp_path / "runs" / point.name
-    run_dir.mkdir(parents=True)
-    module = sweep.load_script(point.script)
-    before = vars(module.parse_args([a for a in point.argv(1) if a not in ("--exp-name", point.method)]))
-    assert before["exp_name"] == "scaleac_state"
-    (run_dir / "config.json").write_text(json.dumps({"flags": json.loads(json.dumps(before))}))
-    assert sweep.recorded_mismatch(str(run_dir), point) is None
+    # runs made before: without --exp-name, and with the method's flags typed instead of its --method preset
+    old_flags = {"scaleac": [], "redq": ["--policy-update-interval", "20", "--no-shrink-perturb",
+                                         "--no-amplitude-scaling"]}
+    module = sweep.load_script(points[0].script)
+    for point in points:
+        run_dir = tmp_path / "runs" / point.name
+        run_dir.mkdir(parents=True)
+        argv = point.argv(1)
+        argv[argv.index("--exp-name"):argv.index("--method") + 2] = old_flags[point.method]
+        before = vars(module.parse_args(argv))
+        assert before["exp_name"] == "scaleac_state" and before["method"] is None
+        (run_dir / "config.json").write_text(json.dumps({"flags": json.loads(json.dumps(before))}))
+        assert sweep.recorded_mismatch(str(run_dir), point) is None
 
 
 def test_bad_grid_is_refused_in_one_line(tmp_path):

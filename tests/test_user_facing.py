@@ -245,3 +245,56 @@ def test_a_tracked_pixel_run_has_its_own_wandb_run_grouped_by_method(tmp_path, m
     assert torch.load(out["checkpoint_path"], weights_only=True)["wandb_id"] == wandb_id
     assert (calls[0]["id"], calls[0]["resume"], calls[0]["group"]) == (wandb_id, "never", "drqv2")
     assert calls[0]["tags"] == ["drqv2", out["args"].env_id, "rr0.5"]
+
+
+# -- the paper's methods by name (--method), and other codebases' spellings ----------------------
+README_PRESETS = {  # the README's table of the paper's methods: what each preset must equal
+    "sac_rr": {"sac": "", "sac-critic-rr": "--policy-update-interval 20",
+               "sr-sac": "--replay-ratio 128 --reset-interval 2560000"},
+    "scaleac_state": {"scaleac": "", "redq": "--replay-ratio 20 --policy-update-interval 20 --no-shrink-perturb "
+                                             "--no-amplitude-scaling",
+                      "scaleac-no-sp": "--no-shrink-perturb", "scaleac-no-ras": "--no-amplitude-scaling"},
+    "scaleac_pixel": {"visual-scaleac": "", "drqv2": "--num-critics 2 --replay-ratio 0.5 --no-shrink-perturb "
+                                                     "--actor-q min",
+                      "adaptive-rr": "--num-critics 2 --replay-ratio 0.5 --no-shrink-perturb --actor-q min "
+                                     "--adaptive-rr"}}
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_method_presets_are_the_readmes_flags_and_every_flag_still_wins(script):
+    """--method NAME: the README's flags of that method as the defaults, its name as --exp-name and in the
+    Args (config.json's flags), any flag typed overriding; the sweep runs each method as its preset; the
+    Literal of --method (what --help lists) is the METHODS table."""
+    import shlex
+    import typing
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmark"))
+    import sweep
+
+    module = SCRIPTS[script][0]
+    assert list(module.METHODS) == list(README_PRESETS[script])
+    assert typing.get_args(typing.get_type_hints(module.Args)["method"])[0].__args__ == tuple(module.METHODS)
+    for method, flags in README_PRESETS[script].items():
+        preset, by_hand = module.parse_args(["--method", method]), module.parse_args(shlex.split(flags))
+        assert (preset.method, preset.exp_name) == (method, method)
+        assert {**vars(preset), "method": None, "exp_name": by_hand.exp_name} == vars(by_hand)
+        assert sweep.METHODS[method] == (f"{script}.py", ["--method", method])
+    first = list(module.METHODS)[1]
+    typed = module.parse_args(["--method", first, "--replay-ratio", "5", "--exp-name", "mine"])
+    assert (typed.replay_ratio, typed.exp_name) == (5, "mine")
+    with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "README.md")) as f:
+        readme = f.read()
+    for method, flags in README_PRESETS[script].items():  # the README's table shows both ways
+        assert f"`--method {method}`" + (f" = `{flags}`" if flags else "") in readme, method
+    assert {name for name, (path, _) in sweep.METHODS.items() if path == f"{script}.py"} == set(module.METHODS)
+
+
+@pytest.mark.parametrize("script, typed, says", [
+    ("sac_rr", "--alpha 0.2", "--init-temperature"), ("sac_rr", "--tau=0.005", "--rho 0.995"),
+    ("scaleac_state", "--alpha 0.2", "--shrink-perturb-alpha"), ("scaleac_state", "--tau 0.005", "--rho 0.995"),
+    ("scaleac_pixel", "--rho 0.99", "--tau 0.01"), ("scaleac_pixel", "--alpha 0.2", "--shrink-perturb-alpha")])
+def test_cleanrl_spellings_are_refused_naming_the_flag_to_use(script, typed, says):
+    module = SCRIPTS[script][0]
+    with pytest.raises(module.FlagError, match=f"^{typed.split('=')[0].split()[0]}: not a flag here; ") as error:
+        module.parse_args(["--env-id", "Hopper-v5", *typed.split()])
+    assert says in str(error.value)

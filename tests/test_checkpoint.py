@@ -296,10 +296,11 @@ def test_the_run_directory_says_what_ran_and_what_a_resume_changed(script, tmp_p
     assert resumed["flags"]["total_timesteps"] == step + 10
     assert {k: resumed[k] for k in ran} == {**ran, "replay_capacity": capacity}
     assert resumed["commit"] == config["commit"] and resumed["torch"] == config["torch"]
+    assert len(config["wandb_id"]) == 12 and resumed["wandb_id"] == config["wandb_id"]  # the same W&B run goes on
     assert resumed["resumes"] == [{"global_step": step, "changed": {"total_timesteps": [args.total_timesteps, step + 10],
                                                                     "resume": [None, out["run_dir"]]},
                                    "torch": torch.__version__, "commit": config["commit"], **elsewhere,
-                                   "replay_capacity": capacity}]
+                                   "replay_capacity": capacity, "wandb_id": config["wandb_id"]}]
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa, px])

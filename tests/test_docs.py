@@ -366,3 +366,44 @@ def test_the_shrink_perturb_box_of_learn_md_runs_and_computes_what_the_script_do
     torch.testing.assert_close(z, z[:, :1].expand(-1, 5))
     torch.testing.assert_close(scaled_next / next_obs, z)
     assert 0.8 <= z.min() and z.max() <= 1.2 and z[:, 0].std() > 0.05  # one z per transition, not one per batch
+
+
+# -- docs/learn.md: the mechanism demo, its measures and its numbers -----------------------------
+def test_the_mechanism_demo_measures_what_it_says_and_learn_md_quotes_its_output(tmp_path):
+    """benchmark/shrink_perturb_small.py: srank_delta counts the singular values that hold 1 - delta of
+    their sum; the distance to phi_0 after one S&P event is exactly alpha times the distance before;
+    a tiny run of the whole demo ends; and every row of the committed results' tables is in learn.md."""
+    import subprocess
+
+    import torch
+
+    sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+    import shrink_perturb_small as demo
+    import scaleac_state as sa
+    from conftest import resolved_args
+
+    features = torch.zeros(2, 256, 4)
+    features[0, :4] = torch.diag(torch.tensor([1.0, 1.0, 1.0, 1.0]))  # four equal directions: rank 4
+    features[1, :4] = torch.diag(torch.tensor([100.0, 1.0, 0.0, 0.0]))  # 100 / 101 of the sum in one: rank 1
+    assert demo.srank(features[:1]) == 4 and demo.srank(features[1:]) == 1 and demo.srank(features) == 2.5
+    args = resolved_args(sa, sa.Args(env_id="Hopper-v5", hidden_dim=16, num_critics=2), act_dim=3)
+    agent = sa.ScaleAC(11, 3, -torch.ones(3), torch.ones(3), args, torch.device("cpu"))
+    with torch.no_grad():
+        for p in agent.qf.parameters():
+            p.add_(torch.randn_like(p))
+    for alpha in (0.8, 0.5, 0.0):
+        trial = __import__("copy").deepcopy(agent)
+        trial.args = __import__("dataclasses").replace(trial.args, shrink_perturb_alpha=alpha)
+        before = demo.distance_to_initial(trial)
+        trial.shrink_perturb()
+        assert demo.distance_to_initial(trial) == pytest.approx(alpha * before, rel=1e-6, abs=1e-9)
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "shrink_perturb_small.py"), "--steps",
+                             "1050", "--replay-ratio", "1", "--after-updates", "4", "--every", "2", "--seeds", "1",
+                             "--alphas", "0.5", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "largest |ratio - alpha| over seeds and alphas" in result.stdout
+    with open(os.path.join(ROOT, "benchmark", "results", "shrink_perturb_small.txt")) as f:
+        rows = [line for line in f.read().splitlines() if line.startswith(("| alpha 0", "| alpha 1", "| no event"))]
+    with open(os.path.join(ROOT, "docs", "learn.md")) as f:
+        learn = f.read()
+    assert len(rows) == 12 and all(row.split("|", 2)[2] in learn for row in rows)

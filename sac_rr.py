@@ -152,11 +152,6 @@ class Args:
 # The paper's methods this script runs, by name (--method): the flags each sets, the README's table
 METHODS = {"sac": {}, "sac-critic-rr": dict(policy_update_interval=20),  # Figure 1: the critic's ratio raised
            "sr-sac": dict(replay_ratio=128, reset_interval=2_560_000)}
-# CleanRL's names for what this script names as the paper does: refused with the flag to use
-OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed with --no-autotune: CleanRL's "
-                              "--alpha 0.2 --no-autotune is --init-temperature 0.2 --no-autotune)",
-                   "--tau": "the target step is the paper's rho, target <- rho * target + (1 - rho) * online "
-                            "(CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -737,6 +732,13 @@ def dmc_task(env_id: str) -> Optional[tuple]:
 def check_env_id(env_id: str) -> None:
     require(env_id in gym.registry or dmc_task(env_id) is not None, "--env-id", "a Gymnasium MuJoCo id such as "
             "Hopper-v5 or Humanoid-v5, or a DeepMind Control task as domain-task such as walker-walk", env_id)
+
+
+# CleanRL's names for what this script names as the paper does: refused with the flag to use
+OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed with --no-autotune: CleanRL's "
+                              "--alpha 0.2 --no-autotune is --init-temperature 0.2 --no-autotune)",
+                   "--tau": "the target step is the paper's rho, target <- rho * target + (1 - rho) * online "
+                            "(CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
 def parse_args(argv: list) -> Args:

@@ -193,11 +193,6 @@ class Args:
 METHODS = {"visual-scaleac": {},
            "drqv2": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min"),
            "adaptive-rr": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min", adaptive_rr=True)}
-# names other codebases use for what this script names otherwise: refused with the flag to use
-OTHER_SPELLINGS = {"--alpha": "DrQ-v2 has no temperature; the paper's alpha, Shrink & Perturb's share kept, is "
-                              "--shrink-perturb-alpha",
-                   "--rho": "the target step keeps DrQ-v2's name, --tau: target <- (1 - tau) * target + tau * "
-                            "online (the paper's rho 0.99 is --tau 0.01)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -988,6 +983,13 @@ def dmc_task(env_id: str) -> Optional[tuple]:
         raise RenderingError(error) from None
     domain, task = env_id.split("-", 1)
     return (domain, task) if (domain, task) in suite.ALL_TASKS else None
+
+
+# names other codebases use for what this script names otherwise: refused with the flag to use
+OTHER_SPELLINGS = {"--alpha": "DrQ-v2 has no temperature; the paper's alpha, Shrink & Perturb's share kept, is "
+                              "--shrink-perturb-alpha",
+                   "--rho": "the target step keeps DrQ-v2's name, --tau: target <- (1 - tau) * target + tau * "
+                            "online (the paper's rho 0.99 is --tau 0.01)"}
 
 
 def parse_args(argv: list) -> Args:

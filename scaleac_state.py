@@ -169,12 +169,6 @@ class Args:
 METHODS = {"scaleac": {}, "redq": dict(replay_ratio=20, policy_update_interval=20, shrink_perturb=False,
                                        amplitude_scaling=False),
            "scaleac-no-sp": dict(shrink_perturb=False), "scaleac-no-ras": dict(amplitude_scaling=False)}  # Figure 6
-# CleanRL's names for what this script names as the paper does: refused with the flag to use
-OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed with --no-autotune: CleanRL's "
-                              "--alpha 0.2 --no-autotune is --init-temperature 0.2 --no-autotune); the paper's "
-                              "alpha, Shrink & Perturb's share kept, is --shrink-perturb-alpha",
-                   "--tau": "the target step is the paper's rho (Line 12), target <- rho * target + (1 - rho) * "
-                            "online (CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -759,6 +753,14 @@ def dmc_task(env_id: str) -> Optional[tuple]:
 def check_env_id(env_id: str) -> None:
     require(env_id in gym.registry or dmc_task(env_id) is not None, "--env-id", "a Gymnasium MuJoCo id such as "
             "Hopper-v5 or Humanoid-v5, or a DeepMind Control task as domain-task such as walker-walk", env_id)
+
+
+# CleanRL's names for what this script names as the paper does: refused with the flag to use
+OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed with --no-autotune: CleanRL's "
+                              "--alpha 0.2 --no-autotune is --init-temperature 0.2 --no-autotune); the paper's "
+                              "alpha, Shrink & Perturb's share kept, is --shrink-perturb-alpha",
+                   "--tau": "the target step is the paper's rho (Line 12), target <- rho * target + (1 - rho) * "
+                            "online (CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
 def parse_args(argv: list) -> Args:

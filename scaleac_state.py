@@ -45,7 +45,8 @@ MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + t
 
 @dataclass
 class Args:
-    """ScaleAC (Algorithm 1) on REDQ, its ablations and REDQ itself (docs/scaleac_state.md)."""
+    """ScaleAC (Algorithm 1) on REDQ, its ablations and REDQ itself (docs/scaleac_state.md).
+    `python scaleac_state.py evaluate --help`: a saved model's returns."""
 
     # Algorithm 1
     method: Optional[Literal["scaleac", "redq", "scaleac-no-sp", "scaleac-no-ras"]] = None
@@ -165,10 +166,10 @@ class Args:
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
 
 
-# The paper's methods this script runs, by name (--method): the flags each sets, the README's table
+# The paper's methods this script runs, by name (--method NAME), each with the flags it sets (the README's table).
 METHODS = {"scaleac": {}, "redq": dict(replay_ratio=20, policy_update_interval=20, shrink_perturb=False,
                                        amplitude_scaling=False),
-           "scaleac-no-sp": dict(shrink_perturb=False), "scaleac-no-ras": dict(amplitude_scaling=False)}  # Figure 6
+           "scaleac-no-sp": dict(shrink_perturb=False), "scaleac-no-ras": dict(amplitude_scaling=False)}  # ablations
 
 
 # ---------------------------------------------------------------------------------------------
@@ -797,7 +798,7 @@ FLAG_RULES = [  # what each numeric flag must be
 def check_flag_rules(args, rules: list) -> None:
     """Each rule: what its flags must be, the test, the flags; the choice flags too (tyro checks them on
     the command line, not in `Args(...)` from Python). None passes only where the field is Optional (a
-    default resolved later), so `Args(total_timesteps=None)` is refused here, not deep in the run."""
+    default resolved later), so `Args(replay_ratio=None)` is refused here, not deep in the run."""
     hints = get_type_hints(type(args))
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
                for name, kind in hints.items() if get_origin(kind) is Literal]
@@ -863,6 +864,10 @@ class Run:
             run_dir = os.path.dirname(self.checkpoint["path"])
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
+        if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
+            step = self.checkpoint["run"]["global_step"]
+            require(resolved.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step "
+                    f"({step})", resolved.total_timesteps)
         self.dir = run_dir or new_run_dir(args)
         self.path = os.path.join(self.dir, CHECKPOINT_NAME)
         check_run_dir(self.dir, self.path, resuming=self.checkpoint is not None)
@@ -886,7 +891,8 @@ class Run:
                     **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
         # the W&B run: an id of its own from the run's first start, the checkpoint's on --resume, so another run
         # of the same name (a trial grid in another folder) never appends to it; grouped by method
-        self.wandb_id = (self.checkpoint or {}).get("wandb_id") or uuid.uuid4().hex[:12]
+        self.wandb_id = ((self.checkpoint.get("wandb_id") or os.path.basename(self.dir)) if self.checkpoint
+                         else uuid.uuid4().hex[:12])  # a checkpoint from before the ids: its id was the run name
         if self.args.track:
             import wandb
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
@@ -1180,19 +1186,17 @@ def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> d
         raise CheckpointError(f"{flag} {path!r}: written by {found}.py, not {script}.py (give it to {found}.py)")
     if state.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{flag} {path!r}: checkpoint format {state.get('format', 1)}, written by {script}.py "
-                              f"before 2026-12-24 (docs/changelog.md); this version reads format {CHECKPOINT_FORMAT}: "
-                              "finish that run with the version that wrote it")
+                              f"before 2026-12-24; this version reads format {CHECKPOINT_FORMAT} (docs/changelog.md: "
+                              "finish such a run with the version that wrote it; load such a model file with "
+                              "docs/checkpoints.md's functions)")
     return {**state, "path": path}
 
 
 def check_resume_flags(args: Args, checkpoint: dict) -> None:
     """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
-    (a flag newer than the checkpoint takes this run's value), and a run shorter than the checkpoint's
-    (its smaller replay capacity would drop transitions, and the final save would keep the loss)."""
-    step, stored = checkpoint["run"]["global_step"], checkpoint["args"]
-    # None: the task's length, as the checkpoint's run resolved it (the other flags must agree), so >= step
-    require(args.total_timesteps is None or args.total_timesteps >= step, "--total-timesteps",
-            f"at least the checkpoint's global_step ({step})", args.total_timesteps)
+    (a flag newer than the checkpoint takes this run's value). Run refuses a run shorter than the checkpoint's
+    once its length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
+    stored = checkpoint["args"]
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
               for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
@@ -1284,7 +1288,7 @@ class EvaluateArgs:
     seed: int = 0
     """the episodes' seeds: seed, seed + 1, ..."""
     capture_video: bool = False
-    """also write the first episode to videos/evaluate/{the file's run directory}.mp4, at the env's rate"""
+    """also write the first episode to videos/evaluate/{run directory}__{file name}.mp4, at the env's rate"""
 
 
 def evaluate_saved(opts: EvaluateArgs) -> list:
@@ -1304,7 +1308,8 @@ def evaluate_saved(opts: EvaluateArgs) -> list:
     print(json.dumps({"path": saved["path"], "env_id": args.env_id, "episodes": opts.episodes, "seed": opts.seed,
                       "mean_return": float(np.mean(returns)), "returns": returns}))
     if frames:
-        video = os.path.join("videos", "evaluate", f"{os.path.basename(os.path.dirname(saved['path']))}.mp4")
+        run_name, file_name = os.path.split(os.path.abspath(saved["path"]))  # e.g. videos/evaluate/{run}__saved.mp4
+        video = os.path.join("videos", "evaluate", f"{os.path.basename(run_name)}__{file_name.split('.')[0]}.mp4")
         write_video(frames, video, env.metadata["render_fps"])
         print(f"video: {video}")
     env.close()

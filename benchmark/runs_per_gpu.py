@@ -1,6 +1,6 @@
 """How much slower a run goes beside others on one device: the s of `sweep.py --runs-per-gpu K`.
 
-    python benchmark/runs_per_gpu.py --device cuda --ks 1 2 4          # Hopper REDQ-size runs on one GPU
+    python benchmark/runs_per_gpu.py --device cuda --ks 1 2 4          # Hopper REDQ runs on one GPU
     python benchmark/runs_per_gpu.py --device cpu --ks 1 2 --steps 1100 # a check that it runs (2 cores)
 
 For each K it starts K copies of one short run of a script at once (same flags, seeds 1..K, each in
@@ -9,6 +9,9 @@ its own run directory, `--num-threads --threads`), waits for all, and reads each
 (imports, CUDA's context, the random warm-up) is left out. s = the mean SPS at K=1 over the mean SPS
 at K, and K / s is what K runs sharing the device give over one alone (the throughput gain). With
 --mps the runs share the GPU through a CUDA MPS daemon started here (sweep.py's `mps_daemon`).
+The K runs start together but their learning steps overlap only in part (start-ups differ by a few
+seconds): over a short run s is an underestimate, so give the runs more learning steps than the
+start-ups' spread takes.
 """
 import argparse
 import json
@@ -65,10 +68,13 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="--num-threads of each run")
     parser.add_argument("--device", default="cuda")
     parser.add_argument("--mps", action="store_true", help="share the GPU through a CUDA MPS daemon")
-    parser.add_argument("--flags", default="", help="more flags for every run, one string, e.g. --flags='--cudagraphs'")
+    parser.add_argument("--flags", default="--method redq", help="more flags for every run, one string, e.g. "
+                                                                "--flags='--method redq --cudagraphs'")
     args = parser.parse_args()
     if args.ks[0] != 1:
         parser.error("--ks must start with 1 (the run alone is the baseline)")
+    if args.steps - args.learning_starts < args.log_interval:
+        parser.error("--steps - --learning-starts must be at least --log-interval (charts/SPS is logged then)")
     with sweep.mps_daemon(args.mps) as env:
         if args.mps and not env:
             print("no CUDA MPS daemon here: the runs share the device by time slices", flush=True)

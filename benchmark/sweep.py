@@ -75,6 +75,7 @@ MAX_REQUEUES = 1000
 GPU_PEAK_TAG = "charts/gpu_peak_memory_gib"  # the scripts log it on CUDA
 FAILED_LOG_LINES = 15  # of a failed local run's log, printed with its name
 MPS_CONTROL = "nvidia-cuda-mps-control"  # CUDA MPS's daemon control, where a node has it (--runs-per-gpu)
+MPS_CONTROL_WAIT_S = 30  # for its start and its quit
 
 
 @dataclass
@@ -352,9 +353,8 @@ def cost_cells(cost: dict) -> tuple:
     return str(cost["runs"]), f"{cost['updates']:.3g}", hours(cost["hours"]), hours(cost["longest_hours"])
 
 
-def shared_cost_sentence(runs: int, k: int) -> str:
+def shared_cost_sentence(runs: int, jobs: int, k: int) -> str:
     """What --runs-per-gpu K changes in the cost, and what it leaves to be measured."""
-    jobs = -(-runs // k)
     return (f"with --runs-per-gpu {k}: {jobs} jobs of up to {k} runs instead of {runs}; the jobs' hours = the hours "
             f"above x s / {k}, where s is how many times slower a run goes beside {k - 1} others on one GPU "
             f"(benchmark/runs_per_gpu.py measures s; no GPU measurement is in this project yet). It pays where "
@@ -442,6 +442,7 @@ class RunJob(Checkpointable):
     def __init__(self, point: Point, out: str, threads: int, env: Optional[dict] = None):
         self.point, self.out, self.threads, self.env = point, os.path.abspath(out), threads, env
         self.process: Optional[subprocess.Popen] = None
+        self.stopped = False  # stop() came before the process started: it does not start
 
     @property
     def name(self) -> str:
@@ -457,6 +458,8 @@ class RunJob(Checkpointable):
         os.makedirs(self.out, exist_ok=True)
         cmd = command(self.point, self.out, self.threads)
         commit = git_commit()  # the code the run starts with (a resumed run keeps its first commit)
+        if self.stopped:
+            return f"{self.point.name}: stopped before it started; a requeue or the next sweep runs it"
         self.process = subprocess.Popen(cmd, cwd=self.out, env={**os.environ, **self.env} if self.env else None)
         returncode, last = None, time.time()
         while returncode is None:  # wall_s grows while the run goes: a sweep killed with it keeps the time
@@ -479,6 +482,7 @@ class RunJob(Checkpointable):
 
     def stop(self) -> None:
         """SIGTERM: the script checkpoints at the end of its current step and exits."""
+        self.stopped = True
         if self.process is not None and self.process.poll() is None:
             self.process.send_signal(signal.SIGTERM)
 
@@ -497,7 +501,8 @@ class RunJob(Checkpointable):
         return DelayedSubmission(RunJob(self.point, self.out, self.threads))
 
     def __getstate__(self):  # a running process does not travel with a requeued job
-        return {"point": self.point, "out": self.out, "threads": self.threads, "env": self.env, "process": None}
+        return {"point": self.point, "out": self.out, "threads": self.threads, "env": self.env, "process": None,
+                "stopped": False}
 
 
 class SharedJob(Checkpointable):
@@ -524,8 +529,10 @@ class SharedJob(Checkpointable):
             except Exception as error:  # noqa: BLE001 - raised below, after the other runs ended
                 outcomes[i] = error
 
+        self.jobs = [RunJob(point, self.out, self.threads) for point in self.points]  # a checkpoint() reaches all
         with mps_daemon(self.mps) as env:
-            self.jobs = [RunJob(point, self.out, self.threads, env) for point in self.points]
+            for job in self.jobs:
+                job.env = env
             threads = [threading.Thread(target=run, args=(i,)) for i in range(len(self.jobs))]
             for thread in threads:
                 thread.start()
@@ -564,7 +571,8 @@ def mps_daemon(wanted: bool):
            "CUDA_MPS_LOG_DIRECTORY": os.path.join(folder, "log")}
     for path in env.values():
         os.makedirs(path)
-    started = subprocess.run([control, "-d"], env={**os.environ, **env}, capture_output=True, text=True)
+    started = subprocess.run([control, "-d"], env={**os.environ, **env}, capture_output=True, text=True,
+                             timeout=MPS_CONTROL_WAIT_S)
     if started.returncode != 0:
         print(f"CUDA MPS not started ({MPS_CONTROL} -d exited with {started.returncode}: {started.stderr.strip()}); "
               "the runs share the GPU by time slices", flush=True)
@@ -576,7 +584,9 @@ def mps_daemon(wanted: bool):
     try:
         yield env
     finally:
-        subprocess.run([control], input="quit\n", env={**os.environ, **env}, capture_output=True, text=True)
+        with contextlib.suppress(subprocess.TimeoutExpired):  # a hung daemon must not hold the job's end
+            subprocess.run([control], input="quit\n", env={**os.environ, **env}, capture_output=True, text=True,
+                           timeout=MPS_CONTROL_WAIT_S)
         shutil.rmtree(folder, ignore_errors=True)
 
 
@@ -602,12 +612,15 @@ def make_executor(args):
 
 
 def make_jobs(points: list, args) -> list:
-    """One job per run, or with --runs-per-gpu K one job per K consecutive runs (the seeds of a configuration,
-    which take about as long and as much memory as each other)."""
+    """One job per run, or with --runs-per-gpu K one job per up to K runs of one configuration (its seeds, which
+    take about as long and as much memory as each other; a configuration's last job may hold fewer)."""
     if args.runs_per_gpu == 1:
         return [RunJob(point, args.out, args.threads) for point in points]
-    k = args.runs_per_gpu
-    return [SharedJob(points[i:i + k], args.out, args.threads, mps=not args.no_mps) for i in range(0, len(points), k)]
+    k, configurations = args.runs_per_gpu, {}
+    for point in points:
+        configurations.setdefault(replace(point, seed=0).name, []).append(point)
+    return [SharedJob(runs[i:i + k], args.out, args.threads, mps=not args.no_mps)
+            for runs in configurations.values() for i in range(0, len(runs), k)]
 
 
 def run_local(jobs: list, executor, parallel: int, poll_s: float = 2.0) -> list:
@@ -667,8 +680,9 @@ def parse_args(argv=None):
                         help="an extra axis: runs with these flags, named by LABEL (repeatable)")
     parser.add_argument("--out", default="sweep", help="the folder that holds runs/ and submitit/ logs")
     parser.add_argument("--executor", choices=["local", "slurm"], default="local")
-    parser.add_argument("--parallel", type=int, help="runs at once (local; default: this machine's cores) / the job "
-                                                     "array's parallelism (Slurm; default: no limit)")
+    parser.add_argument("--parallel", type=int, help="jobs at once (local; default: this machine's cores / "
+                                                     "--runs-per-gpu) / the job array's parallelism (Slurm; default: "
+                                                     "no limit); a job is one run, or K with --runs-per-gpu K")
     parser.add_argument("--threads", type=int, default=None,
                         help="--num-threads of each run (default: 1 locally, on Slurm --cpus / --runs-per-gpu; "
                              "0 = torch's default)")
@@ -756,7 +770,7 @@ def main(argv=None) -> int:
             for note in total["approximations"]:
                 print(f"an approximation: {note}")
             if args.runs_per_gpu > 1:
-                print(shared_cost_sentence(len(points), args.runs_per_gpu))
+                print(shared_cost_sentence(len(points), len(make_jobs(points, args)), args.runs_per_gpu))
         except ValueError as error:
             sys.exit(f"error: {error}")
         return 0
@@ -766,10 +780,11 @@ def main(argv=None) -> int:
                 resolved_run(point)
         except ValueError as error:
             sys.exit(f"error: {error}")
-        jobs = {id(point): i for i, job in enumerate(make_jobs(points, args)) for point in getattr(job, "points", [])}
+        todo = [p for p in points if not is_finished(run_dir_of(args.out, p))]  # the jobs a submission would make
+        jobs = {id(point): i for i, job in enumerate(make_jobs(todo, args)) for point in getattr(job, "points", [])}
         for point in points:
-            state = "finished, skipped" if is_finished(run_dir_of(args.out, point)) else "to run"
-            job = f", job {jobs[id(point)] + 1} of {max(jobs.values()) + 1}" if jobs else ""
+            state = "finished, skipped" if id(point) not in {id(p) for p in todo} else "to run"
+            job = f", job {jobs[id(point)] + 1} of {max(jobs.values()) + 1}" if id(point) in jobs else ""
             print(f"# {point.name} ({state}{job})")
             print(f"(cd {shlex.quote(args.out)} && {shlex.join(command(point, args.out, args.threads))})")
         return 0

@@ -242,10 +242,11 @@ def short_run(script: str):
 
 
 @pytest.mark.parametrize("script", ["sac_rr", "scaleac_state", "scaleac_pixel"])
-def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script, tmp_path, rendering):
+def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script, tmp_path, rendering, monkeypatch):
     """A run resumed with --total-timesteps below its checkpoint's step used to build a smaller
     replay, keep its newest rows, train zero steps and save over the checkpoint: transitions lost
-    for good. It is refused, naming the flag and the step, before anything is written."""
+    for good. It is refused, naming the flag and the step, before anything is written; so is a length
+    left to the task (None) that resolves below the step (a checkpoint made before that default)."""
     module, args, out = short_run(script)
     path = out["checkpoint_path"]
     before, files = open(path, "rb").read(), sorted(os.listdir(out["run_dir"]))
@@ -254,6 +255,13 @@ def test_resume_refuses_a_shorter_run_and_leaves_the_checkpoint_as_it_was(script
     with pytest.raises(module.FlagError, match=rf"^--total-timesteps must be at least the checkpoint's global_step "
                                                rf"\({step}\) \(got {step - 10}\)$"):
         trained(module, shorter)
+    if module is px:
+        monkeypatch.setitem(px.TRAIN_FRAMES, px.difficulty(args.env_id), (step - 10) * args.action_repeat)
+    else:
+        monkeypatch.setattr(module, "MUJOCO_TIMESTEPS", step - 10)  # InvertedPendulum's length, were it this short
+    with pytest.raises(module.FlagError, match=rf"^--total-timesteps must be at least the checkpoint's global_step "
+                                               rf"\({step}\) \(got {step - 10}\)$"):
+        trained(module, module.Args(**{**vars(shorter), "total_timesteps": None}))
     assert open(path, "rb").read() == before and sorted(os.listdir(out["run_dir"])) == files
     same = trained(module, module.Args(**{**vars(shorter), "total_timesteps": step}))  # nothing left to do: allowed
     assert same["buffer"].size == out["buffer"].size
@@ -476,7 +484,7 @@ def test_evaluate_runs_a_model_file_or_a_checkpoint_as_the_run_evaluated_it(name
     from moviepy import VideoFileClip
 
     env = px.make_env(out["args"], 0) if module is px else module.make_env(args.env_id, 0)
-    with VideoFileClip(str(tmp_path / "videos" / "evaluate" / "run.mp4")) as clip:
+    with VideoFileClip(str(tmp_path / "videos" / "evaluate" / "run__checkpoint.mp4")) as clip:
         assert clip.fps == pytest.approx(env.metadata["render_fps"], rel=0.01)  # Hopper 125; cartpole, repeat 2: 50
     other = "scaleac_state" if module is sac_rr else "sac_rr"
     result = subprocess.run([sys.executable, os.path.join(ROOT, f"{other}.py"), "evaluate", model], capture_output=True,

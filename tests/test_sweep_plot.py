@@ -746,6 +746,10 @@ def test_runs_per_gpu_puts_k_runs_at_once_in_one_job_with_its_own_mps_daemon(tmp
                                    "--out", str(tmp_path / "out")])
     jobs = sweep.make_jobs(sweep.expand_grid(grid), args)
     assert [[p.seed for p in job.points] for job in jobs] == [[1, 2], [3]]  # consecutive seeds, the rest alone
+    mixed = sweep.make_jobs(sweep.expand_grid({**grid, "methods": ["sac", "sr-sac"]}), args)
+    assert [[p.name.split("__rr")[0] + f"/{p.seed}" for p in job.points] for job in mixed] == [
+        ["sac__Hopper-v5/1", "sac__Hopper-v5/2"], ["sac__Hopper-v5/3"],
+        ["sr-sac__Hopper-v5/1", "sr-sac__Hopper-v5/2"], ["sr-sac__Hopper-v5/3"]]  # a job never mixes methods
     assert jobs[0]().splitlines() == ["sac__Hopper-v5__rr1__s1: done", "sac__Hopper-v5__rr1__s2: done"]
     runs = [json.loads((tmp_path / f"s{seed}.json").read_text()) for seed in (1, 2)]
     assert all(run["threads"] == 2 for run in runs)  # --cpus 4 split between the 2 runs
@@ -761,6 +765,16 @@ def test_runs_per_gpu_puts_k_runs_at_once_in_one_job_with_its_own_mps_daemon(tmp
         sweep.make_jobs(sweep.expand_grid(grid), args)[0]()
         assert json.loads((tmp_path / "s1.json").read_text())["pipe"] is None
     assert len(mps_log.read_text().splitlines()) == 2
+
+
+def test_a_run_stopped_before_its_process_started_does_not_start(tmp_path, monkeypatch):
+    """A pre-emption while a shared job is still starting its runs: a run that had not started keeps the stop."""
+    _stand_in_runs(tmp_path, monkeypatch, {})
+    point, = sweep.expand_grid({"methods": ["sac"], "env_ids": ["Hopper-v5"], "replay_ratios": [1], "seeds": [1]})
+    job = sweep.RunJob(point, str(tmp_path / "out"), 1)
+    job.stop()
+    assert job().endswith("stopped before it started; a requeue or the next sweep runs it")
+    assert not (tmp_path / "s1.json").exists()
 
 
 def test_a_daemon_that_fails_to_start_leaves_the_runs_without_mps(tmp_path, monkeypatch, capsys):

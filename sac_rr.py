@@ -1234,7 +1234,7 @@ def keep_freed_cpu_memory() -> None:
         libc.mallopt(m_trim_threshold, 2**30)
 
 
-# -- Model files (--save-model; docs/checkpoints.md loads one) ----------------------------------
+# -- Videos, model files (--save-model; docs/checkpoints.md loads one) and evaluating them -----
 def write_video(frames: list, path: str, fps: float) -> None:
     """Frames (H x W x 3, uint8) as an mp4 playing at `fps`: the env's own rate (its `render_fps`)."""
     from moviepy import ImageSequenceClip
@@ -1283,8 +1283,8 @@ def evaluate_saved(opts: EvaluateArgs) -> list:
     print(json.dumps({"path": saved["path"], "env_id": args.env_id, "episodes": opts.episodes, "seed": opts.seed,
                       "mean_return": float(np.mean(returns)), "returns": returns}))
     if frames:
-        run_name, file_name = os.path.split(os.path.abspath(saved["path"]))  # e.g. videos/evaluate/{run}__saved.mp4
-        video = os.path.join("videos", "evaluate", f"{os.path.basename(run_name)}__{file_name.split('.')[0]}.mp4")
+        run_dir, file_name = os.path.split(os.path.abspath(saved["path"]))  # e.g. videos/evaluate/{run}__saved.mp4
+        video = os.path.join("videos", "evaluate", f"{os.path.basename(run_dir)}__{file_name.split('.')[0]}.mp4")
         write_video(frames, video, env.metadata["render_fps"])
         print(f"video: {video}")
     env.close()

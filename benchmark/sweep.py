@@ -782,8 +782,9 @@ def main(argv=None) -> int:
             sys.exit(f"error: {error}")
         todo = [p for p in points if not is_finished(run_dir_of(args.out, p))]  # the jobs a submission would make
         jobs = {id(point): i for i, job in enumerate(make_jobs(todo, args)) for point in getattr(job, "points", [])}
+        to_run = {id(point) for point in todo}
         for point in points:
-            state = "finished, skipped" if id(point) not in {id(p) for p in todo} else "to run"
+            state = "to run" if id(point) in to_run else "finished, skipped"
             job = f", job {jobs[id(point)] + 1} of {max(jobs.values()) + 1}" if id(point) in jobs else ""
             print(f"# {point.name} ({state}{job})")
             print(f"(cd {shlex.quote(args.out)} && {shlex.join(command(point, args.out, args.threads))})")

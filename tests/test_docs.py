@@ -373,6 +373,8 @@ def test_the_mechanism_demo_measures_what_it_says_and_learn_md_quotes_its_output
     """benchmark/shrink_perturb_small.py: srank_delta counts the singular values that hold 1 - delta of
     their sum; the distance to phi_0 after one S&P event is exactly alpha times the distance before;
     a tiny run of the whole demo ends; and every row of the committed results' tables is in learn.md."""
+    import copy
+    import dataclasses
     import subprocess
 
     import torch
@@ -392,8 +394,8 @@ def test_the_mechanism_demo_measures_what_it_says_and_learn_md_quotes_its_output
         for p in agent.qf.parameters():
             p.add_(torch.randn_like(p))
     for alpha in (0.8, 0.5, 0.0):
-        trial = __import__("copy").deepcopy(agent)
-        trial.args = __import__("dataclasses").replace(trial.args, shrink_perturb_alpha=alpha)
+        trial = copy.deepcopy(agent)
+        trial.args = dataclasses.replace(trial.args, shrink_perturb_alpha=alpha)
         before = demo.distance_to_initial(trial)
         trial.shrink_perturb()
         assert demo.distance_to_initial(trial) == pytest.approx(alpha * before, rel=1e-6, abs=1e-9)

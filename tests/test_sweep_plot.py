@@ -1,6 +1,7 @@
 """benchmark/sweep.py (grids on submitit) and benchmark/plot.py (the paper's figures from the logs)."""
 import json
 import os
+import pickle
 import shlex
 import signal
 import shutil
@@ -230,15 +231,21 @@ def _capture(job):  # the thread's outcome: its return value or its exception
         return error
 
 
-def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypatch):
-    """Without a cluster: a stand-in sbatch keeps the submission file submitit writes."""
-    fake_bin = tmp_path / "bin"  # submitit looks for srun before it builds a Slurm executor
+def _fake_slurm(tmp_path, monkeypatch) -> None:
+    """Stand-ins for srun (submitit looks for it before it builds a Slurm executor) and sbatch, which keeps the
+    submission file submitit writes as tmp_path/submitted.sh."""
+    fake_bin = tmp_path / "bin"
     fake_bin.mkdir()
     (fake_bin / "srun").write_text("#!/bin/sh\nexit 0\n")
     (fake_bin / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted.sh\necho "Submitted batch job 4242"\n')
     for tool in ("srun", "sbatch"):
         (fake_bin / tool).chmod(0o755)
     monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
+
+
+def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypatch):
+    """Without a cluster: a stand-in sbatch keeps the submission file submitit writes."""
+    _fake_slurm(tmp_path, monkeypatch)
     argv = ["--methods", "scaleac", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "64", "--seeds", "1", "2",
             "--executor", "slurm", "--partition", "gpu", "--gpus", "1", "--cpus", "4", "--mem-gb", "32",
             "--time-min", "600", "--parallel", "3", "--account", "rl-lab", "--qos", "high", "--constraint", "h100",
@@ -255,7 +262,7 @@ def test_slurm_submission_is_one_job_array_with_the_resources(tmp_path, monkeypa
     assert "submitit.core._submit" in text  # each array task unpickles and runs one RunJob
     pickles = list((tmp_path / "out" / "submitit").rglob("*submitted.pkl"))
     assert len(pickles) == 4  # methods x seeds
-    jobs = [__import__("pickle").load(open(p, "rb")) for p in pickles]
+    jobs = [pickle.load(open(p, "rb")) for p in pickles]
     names = sorted(job.function.point.name for job in jobs)
     assert names == sorted(f"{m}__Hopper-v5__rr64__s{s}" for m in ("redq", "scaleac") for s in (1, 2))
     assert all("--num-threads" in sweep.command(job.function.point, args.out, 4) for job in jobs)
@@ -816,26 +823,20 @@ def test_a_shared_job_checkpoints_all_its_runs_and_requeues_them_together(tmp_pa
     thread.join(timeout=60)
     assert outcome[0].splitlines() == [f"{p.name}: stopped by signal 15; a requeue or the next sweep resumes it"
                                        for p in points]
-    again = __import__("pickle").loads(__import__("pickle").dumps(requeued)).function
+    again = pickle.loads(pickle.dumps(requeued)).function
     assert isinstance(again, sweep.SharedJob) and [p.name for p in again.points] == [p.name for p in points]
     assert again.jobs == [] and again.threads == 1 and again.mps is False
 
 
 def test_runs_per_gpu_on_slurm_is_an_array_of_shared_jobs(tmp_path, monkeypatch):
-    fake_bin = tmp_path / "bin"
-    fake_bin.mkdir()
-    (fake_bin / "srun").write_text("#!/bin/sh\nexit 0\n")
-    (fake_bin / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted.sh\necho "Submitted batch job 4242"\n')
-    for tool in ("srun", "sbatch"):
-        (fake_bin / tool).chmod(0o755)
-    monkeypatch.setenv("PATH", f"{fake_bin}{os.pathsep}{os.environ['PATH']}")
+    _fake_slurm(tmp_path, monkeypatch)
     argv = ["--methods", "redq", "--env-ids", "Hopper-v5", "--replay-ratios", "20", "--seeds", "1", "2", "3", "4",
             "5", "--executor", "slurm", "--gpus", "1", "--cpus", "8", "--runs-per-gpu", "4",
             "--out", str(tmp_path / "out")]
     assert sweep.main(argv) == 0
     assert "#SBATCH --array=0-1" in (tmp_path / "submitted.sh").read_text()  # 5 runs, 2 jobs
     pickles = list((tmp_path / "out" / "submitit").rglob("*submitted.pkl"))
-    jobs = sorted((__import__("pickle").load(open(p, "rb")).function for p in pickles), key=lambda j: -len(j.points))
+    jobs = sorted((pickle.load(open(p, "rb")).function for p in pickles), key=lambda j: -len(j.points))
     assert [[p.seed for p in job.points] for job in jobs] == [[1, 2, 3, 4], [5]]
     assert all(job.threads == 2 and job.mps for job in jobs)
     result = run_sweep(*argv[:-2], "--cpus", "2", "--dry-run", "--out", str(tmp_path / "out"))

@@ -5,13 +5,15 @@
 #   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
 #   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --actor-q min
 #                       --no-shrink-perturb
-#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --actor-q min --no-shrink-perturb
-#                       --adaptive-rr
+#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --actor-q min
+#                       --no-shrink-perturb --adaptive-rr
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
+import ast
 import ctypes
 import importlib.metadata
 import importlib.util
+import inspect
 import json
 import math
 import os
@@ -20,27 +22,23 @@ import random
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 import uuid
 from collections import deque
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field, replace
-from typing import Literal, Optional, get_args, get_origin, get_type_hints
+from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
+from typing import Annotated, Literal, Optional, Union, get_args, get_origin, get_type_hints
 
-# headless rendering by default; must be set before MuJoCo or dm_control is imported
-os.environ.setdefault("MUJOCO_GL", "egl")
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from tqdm import tqdm
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-import torch.nn as nn  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
-import tyro  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-SCRIPT = "scaleac_pixel"  # checkpoints name the script that wrote them
 FRAME_SIZE = 84  # DrQ-v2 renders 84x84 RGB
-RENDER_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL, the default) or libosmesa6 with MUJOCO_GL=osmesa"
 EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed: seed + this
 MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + this
 # DrQ-v2's difficulty classes (cfgs/task/{easy,medium,hard}.yaml): humanoid is hard, these are easy, the rest medium
@@ -65,26 +63,27 @@ class Args:
     `python scaleac_pixel.py evaluate --help`: a saved agent's returns."""
 
     # Algorithm 2 (what ScaleAC adds to DrQ-v2)
-    method: Optional[Literal["visual-scaleac", "drqv2", "adaptive-rr"]] = None
-    """one of the paper's methods (METHODS, below): its flags become the defaults, a flag typed still wins"""
+    method: Literal["visual-scaleac", "drqv2", "adaptive-rr"] = "visual-scaleac"
+    """the paper's method: it decides each setting below left unset (None; the README's table, docs/scaleac_pixel.md)"""
     env_id: str = "hopper-hop"
     """a DeepMind Control task as domain-task (hopper-hop, walker-stand, reacher-hard, ...)"""
     total_timesteps: Optional[int] = None
     """agent steps, frames / action repeat (None: DrQ-v2's frames for the task: easy 1.1M, medium 3.1M, hard 30.1M)"""
-    replay_ratio: float = 8.0
-    """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps, DrQ-v2's rate)"""
+    replay_ratio: Optional[float] = None
+    """N_RR: updates per agent step; fractions allowed (0.5 = one update every 2 steps; None: 8, DrQ-v2's 0.5)"""
     policy_update_interval: int = 1
     """T_theta: actor update on every T_theta-th update and the last of each step (Appendix C: 1)"""
-    num_critics: int = 10
-    """N: critic heads in the ensemble"""
+    num_critics: Optional[int] = None
+    """N: critic heads in the ensemble (None: 10, DrQ-v2's 2)"""
     num_min_critics: int = 2
     """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (13))"""
-    actor_q: Literal["mean", "min"] = "mean"
+    actor_q: Optional[Literal["mean", "min"]] = None
     """the critic heads in the actor's objective: their mean (Eq. (15), ScaleAC) or their min (DrQ-v2's twin Q)"""
     augmentation: bool = True
     """random shift (+-4 whole pixels, DrQ-v2's) of obs and next obs in every minibatch (Line 7)"""
-    shrink_perturb: bool = True
-    """periodic Shrink & Perturb of encoder, actor and critic towards their initial parameters (Lines 18-19)"""
+    shrink_perturb: Optional[bool] = None
+    """periodic Shrink & Perturb of encoder, actor and critic towards their initial parameters (Lines 18-19; None:
+    on, off for DrQ-v2 and Adaptive RR)"""
     shrink_perturb_interval: int = 2000
     """T_R: agent steps between two Shrink & Perturb events (fires when t mod T_R = 0)"""
     shrink_perturb_alpha: float = 0.8
@@ -123,7 +122,7 @@ class Args:
     std_clip: float = 0.3
     """clip of the policy noise in the target and the actor loss"""
     # Adaptive RR (Ma et al. 2024), a baseline
-    adaptive_rr: bool = False
+    adaptive_rr: Optional[bool] = None
     """Adaptive RR: start at --adaptive-rr-low, switch once to --adaptive-rr-high when the critic's FAU has settled"""
     adaptive_rr_low: float = 0.5
     """replay ratio before the switch"""
@@ -147,8 +146,8 @@ class Args:
     """replay samples scored by the dormant metric (at least 256)"""
     log_interval: int = 100
     """env steps between two logs of losses and SPS"""
-    exp_name: str = "scaleac_pixel"
-    """the name of this experiment (part of the run name)"""
+    exp_name: Optional[str] = None
+    """the name of this experiment (part of the run name; the W&B group; None: the method's name)"""
     run_name: Optional[str] = None
     """the run directory's name under runs/ (None: {env_id}__{exp_name}__{seed}__{unix time}; not one in use)"""
     track: bool = False
@@ -191,29 +190,40 @@ class Args:
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
 
 
-# The paper's methods this script runs, by name (--method NAME), each with the flags it sets (the README's table).
-METHODS = {"visual-scaleac": {},
-           "drqv2": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min"),
+# ---------------------------------------------------------------------------------------------
+# The settings a run uses: the method's and the task's (DrQ-v2's configuration), in one place (resolve)
+# ---------------------------------------------------------------------------------------------
+# The paper's methods this script runs (--method NAME), each with the settings it decides (the README's table)
+METHODS = {"visual-scaleac": dict(num_critics=10, replay_ratio=8.0, shrink_perturb=True, actor_q="mean",
+                                  adaptive_rr=False),
+           "drqv2": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min", adaptive_rr=False),
            "adaptive-rr": dict(num_critics=2, replay_ratio=0.5, shrink_perturb=False, actor_q="min", adaptive_rr=True)}
 
 
-# ---------------------------------------------------------------------------------------------
-# Task defaults: DrQ-v2's per-task configuration
-# ---------------------------------------------------------------------------------------------
+def training_device(args: Args) -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+
 def difficulty(env_id: str) -> str:  # DrQ-v2's class of a task
     domain = env_id.split("-", 1)[0]
     return "hard" if domain == "humanoid" else ("easy" if env_id in DRQV2_EASY_TASKS else "medium")
 
 
-def task_defaults(args: Args) -> Args:
-    """The Args a run uses: where a flag is None, DrQ-v2's per-task setting."""
-    humanoid = args.env_id.split("-", 1)[0] == "humanoid"
-    task = {"n_step": 3, "batch_size": 256, "buffer_size": 1_000_000, **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
-    return replace(args, std_schedule_steps=args.std_schedule_steps or STD_SCHEDULE_STEPS[difficulty(args.env_id)],
-                   total_timesteps=args.total_timesteps or TRAIN_FRAMES[difficulty(args.env_id)] // args.action_repeat,
-                   lr=args.lr or (8e-5 if humanoid else 1e-4),
-                   feature_dim=args.feature_dim or (100 if humanoid else 50),
-                   **{name: getattr(args, name) or task[name] for name in task})
+def method_settings(method: str, env_id: str) -> dict:
+    """What the --method decides (on any task here): its METHODS entry, and its name as --exp-name."""
+    return {**METHODS[method], "exp_name": method}
+
+
+def resolve(args: Args) -> Args:
+    """The Args a run uses. A setting left None takes the --method's (method_settings), else DrQ-v2's for the
+    task (its cfgs/task files, which the paper ran pixels with; Appendix B). train() and the agent call it, so
+    the command line, a Python caller and any harness run the same experiment for the same Args."""
+    humanoid, level = args.env_id.split("-", 1)[0] == "humanoid", difficulty(args.env_id)
+    task = {**dict(n_step=3, batch_size=256, buffer_size=1_000_000, std_schedule_steps=STD_SCHEDULE_STEPS[level],
+                   total_timesteps=TRAIN_FRAMES[level] // args.action_repeat, lr=8e-5 if humanoid else 1e-4,
+                   feature_dim=100 if humanoid else 50), **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
+    settings = {**task, **method_settings(args.method, args.env_id)}
+    return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) is None})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -570,6 +580,7 @@ class VisualScaleAC:
     parameters that Shrink & Perturb returns towards."""
 
     def __init__(self, obs_shape, act_dim: int, args: Args, device):
+        args = resolve(args)  # the method's settings, should the caller not have resolved them
         self.args, self.device = args, device
         self.encoder = Encoder(obs_shape[0], obs_shape[1]).to(device)
         self.actor = Actor(self.encoder.repr_dim, act_dim, args.feature_dim, args.hidden_dim).to(device)
@@ -803,8 +814,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
     """Runs (or resumes) one run of Algorithm 2. Returns 0 at its end, or the signal that stopped it
     (SIGTERM, SIGINT, SIGUSR2) once this step's checkpoint is written."""
     with Run(args, run_dir) as run:  # appendix: input checks, resume, run directory, seeds, environments, logs
-        args, (env, eval_env) = run.args, run.envs  # args: every task default resolved (task_defaults)
-        device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        env, eval_env = run.envs
+        args = resolve(args)  # the settings of the method and the task (above)
+        device = training_device(args)
         act_dim, obs_shape = env.action_space.shape[0], (3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE)
         agent = VisualScaleAC(obs_shape, act_dim, args, device)  # Line 1
         rb = FrameReplayBuffer(min(args.buffer_size, 2 * args.total_timesteps + 2), (3, FRAME_SIZE, FRAME_SIZE),
@@ -832,8 +844,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
             obs, needs_reset = stack.step(frame), terminated or truncated
             if needs_reset:
                 progress.episode += 1
-                run.log({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length,
-                         "charts/episodic_return_by_frame": episodic_return}, global_step)
+                run.log({"charts/episodic_return": episodic_return, "charts/episodic_length": episodic_length},
+                        global_step)
+                run.log({"charts/episodic_return_by_frame": episodic_return}, global_step * args.action_repeat)
                 if schedule.on_episode_end(progress.episode, agent, global_step):  # Adaptive RR switched now
                     run.log({"charts/adaptive_rr_switch_step": global_step,
                              "charts/adaptive_rr_switch_frame": global_step * args.action_repeat}, global_step)
@@ -856,8 +869,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
                 frames = [] if args.capture_video else None  # the first episode's, for --capture-video
                 returns = evaluate(agent, eval_env, args, args.seed + EVAL_SEED_OFFSET + global_step, frames)
                 progress.last_eval = float(np.mean(returns))
-                run.log({"eval/episodic_return": progress.last_eval, "eval/episodic_return_std": float(np.std(returns)),
-                         "eval/episodic_return_by_frame": progress.last_eval}, global_step, video=frames)
+                run.log({"eval/episodic_return": progress.last_eval, "eval/episodic_return_std": float(np.std(returns))},
+                        global_step, video=frames)
+                run.log({"eval/episodic_return_by_frame": progress.last_eval}, global_step * args.action_repeat)
 
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:  # Line 18: t mod T_R = 0
                 # the dormant ratio just before and after, on the same samples: the drop S&P causes
@@ -897,6 +911,10 @@ def evaluate(agent: VisualScaleAC, env: "PixelDMCEnv", args: Args, seed: int, fr
 # resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
 # The definitions the scripts share are the same text in each (tests/test_shared_blocks.py).
 # =============================================================================================
+SCRIPT = "scaleac_pixel"  # checkpoints, model files and config.json name the script that wrote them
+RENDER_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri (EGL, the default) or libosmesa6 with MUJOCO_GL=osmesa"
+
+
 # -- Environment: DMC as 84x84 RGB frames with action repeat (the caller stacks them) ---------
 class PixelDMCEnv(gym.Env):
     """A DeepMind Control task seen through its camera. Each step repeats the action
@@ -996,19 +1014,59 @@ OTHER_SPELLINGS = {"--alpha": "DrQ-v2 has no temperature; the paper's alpha, Shr
 
 def parse_args(argv: list) -> Args:
     """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
-    --method's flags, and with --resume the checkpoint's, are the defaults, so a flag typed now overrides
-    one (and on resume check_resume_flags judges it)."""
+    defaults are the --method's on the --env-id's task (method_settings), with --resume the checkpoint's, so
+    that --help shows them and a flag typed now overrides one (on resume check_resume_flags judges it)."""
     for name in (typed.split("=", 1)[0] for typed in argv):
         if name in OTHER_SPELLINGS:
             raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
-    args = tyro.cli(Args, args=argv)
-    if args.method:  # a preset: its flags as the defaults, its name as the run's --exp-name unless one is given
-        args = tyro.cli(Args, args=argv, default=Args(**{"exp_name": args.method, **METHODS[args.method],
-                                                          "method": args.method}))
-    if args.resume:
-        stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
-        args = tyro.cli(Args, args=argv, default=Args(**{k: v for k, v in stored.items() if k in vars(args)}))
-    return args
+    typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
+    if typed.resume:
+        defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
+    else:
+        defaults = method_defaults(Args(method=typed.method, env_id=typed.env_id))
+    return read_flags(argv, defaults)
+
+
+def method_defaults(args: Args) -> Args:
+    return replace(args, **method_settings(args.method, args.env_id))
+
+
+RUN_SETTINGS_FROM = "eval_interval"  # Args' fields from this one on are the run's (--help's second group)
+HELP_GROUPS = {"algorithm": "the paper's settings (Appendix C; None: resolved for the --method and --env-id)",
+               "run": "the run's settings: evaluation, logs, checkpoints, speed"}
+
+
+def read_flags(argv: list, defaults: Args) -> Args:
+    """tyro reads Args with `defaults` as theirs, the fields in HELP_GROUPS' two groups (their flags keep
+    their names), a default that is not None typed without None (so a bool keeps its --no- form)."""
+    hints, docs, groups = get_type_hints(Args), field_docs(Args), {group: [] for group in HELP_GROUPS}
+    group = "algorithm"
+    for name in (f.name for f in fields(Args)):
+        group = "run" if name == RUN_SETTINGS_FROM else group
+        kind, value = hints[name], getattr(defaults, name)
+        if value is not None and type(None) in get_args(kind):
+            kind = Union[tuple(k for k in get_args(kind) if k is not type(None))]
+        groups[group].append((name, Annotated[kind, tyro.conf.arg(help=docs.get(name))], field(default=value)))
+    parts = {group: make_dataclass(group, members) for group, members in groups.items()}
+    cli = make_dataclass("Args", [(group, Annotated[part, tyro.conf.arg(help=HELP_GROUPS[group])],
+                                   field(default_factory=part)) for group, part in parts.items()])
+    parsed = tyro.cli(cli, args=argv, prog=f"{SCRIPT}.py", description=Args.__doc__,
+                      config=(tyro.conf.OmitArgPrefixes,))
+    return Args(**{name: value for part in vars(parsed).values() for name, value in vars(part).items()})
+
+
+def field_docs(cls) -> dict:
+    """{field: the docstring below it} of a dataclass in this file (what tyro shows for a field)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {node.target.id: doc.value.value for node, doc in zip(body, body[1:]) if isinstance(node, ast.AnnAssign)
+            and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)}
+
+
+def checkpoint_flags(checkpoint: dict) -> dict:
+    """The flags a checkpoint's run was given, as this version's Args takes them (one from before --method
+    was a setting of its own ran the default method, all its settings given)."""
+    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    return {**stored, "method": stored.get("method") or Args().method}
 
 
 FLAG_RULES = [  # what each numeric flag must be
@@ -1031,8 +1089,10 @@ def check_flag_rules(args, rules: list) -> None:
     the command line, not in `Args(...)` from Python). None passes only where the field is Optional (a
     default resolved later), so `Args(replay_ratio=None)` is refused here, not deep in the run."""
     hints = get_type_hints(type(args))
+    literals = {name: kind for name, hint in hints.items() for kind in (hint, *get_args(hint))
+                if get_origin(kind) is Literal}  # Optional[Literal[...]] too
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
-               for name, kind in hints.items() if get_origin(kind) is Literal]
+               for name, kind in literals.items()]
     given = [(f"a value of type {getattr(kind, '__name__', kind)}", lambda v: True, [name])
              for name, kind in hints.items()]
     for allowed, ok, names in choices + rules + given:
@@ -1062,12 +1122,12 @@ def validate_args(args: Args) -> Args:
             "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
     require(dmc_task(args.env_id) is not None, "--env-id", "a DeepMind Control task as domain-task, such as "
             "hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk (pixels need DMC)", args.env_id)
-    require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
-            f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
     networks = set(args.shrink_perturb_networks.split("+"))
     require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
             "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
-    resolved = task_defaults(args)  # what the flags mean together, with the task defaults resolved
+    resolved = resolve(args)  # what the flags mean together, every setting resolved
+    require(1 <= args.num_min_critics <= resolved.num_critics, "--num-min-critics",
+            f"an integer in [1, --num-critics = {resolved.num_critics}]", args.num_min_critics)
     require(args.learning_starts < resolved.total_timesteps, "--learning-starts", f"smaller than --total-timesteps "
             f"({resolved.total_timesteps}), or no update is ever made", args.learning_starts)
     capacity = min(resolved.buffer_size, resolved.total_timesteps)
@@ -1092,28 +1152,27 @@ class Run:
 
     def __init__(self, args: Args, run_dir: Optional[str] = None):
         self.checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
-        if self.checkpoint:
-            check_resume_flags(args, self.checkpoint)
-            run_dir = os.path.dirname(self.checkpoint["path"])
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
         if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
+            check_resume_flags(args, self.checkpoint)
+            run_dir = os.path.dirname(self.checkpoint["path"])
             step = self.checkpoint["run"]["global_step"]
             require(resolved.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step "
                     f"({step})", resolved.total_timesteps)
-        self.dir = run_dir or new_run_dir(args)
+        self.dir = run_dir or new_run_dir(resolved)
         self.path = os.path.join(self.dir, CHECKPOINT_NAME)
         check_run_dir(self.dir, self.path, resuming=self.checkpoint is not None)
         if args.num_threads:
             torch.set_num_threads(args.num_threads)
         seed_everything(args.seed, args.torch_deterministic)
-        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        self.device = training_device(args)
         # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
         if self.device.type == "cpu":
             keep_freed_cpu_memory()
         self.envs = (make_env(args, args.seed), make_env(args, args.seed + EVAL_SEED_OFFSET))
-        self.flags, self.args = args, resolved
+        self.flags, self.args = args, resolved  # the flags as given (config.json) and the settings train() resolves
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
         # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
@@ -1202,14 +1261,12 @@ class Run:
         return self.progress
 
     def log(self, values: dict, step: int, video: Optional[list] = None) -> None:
-        """Scalars under their tags at agent step `step`, a `*_by_frame` tag at its frame count (step x action
-        repeat); console lines for episodes (one per PRINT_INTERVAL_S) and evaluations; --capture-video's
+        """Scalars under their tags at `step` (the agent step; a `*_by_frame` tag's: its frame count); console lines for episodes (one per PRINT_INTERVAL_S) and evaluations; --capture-video's
         frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
         for tag, value in values.items():
-            if tag.endswith("_by_frame"):
-                self.by_frame.append([tag, step * self.args.action_repeat, float(value)])
-            self.writer.add_scalar(tag, float(value), step * self.args.action_repeat if tag.endswith("_by_frame")
-                                   else step)
+            if tag.endswith("_by_frame"):  # logged at its frame count, past the run's agent step
+                self.by_frame.append([tag, step, float(value)])
+            self.writer.add_scalar(tag, float(value), step)
         episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
         if "charts/episodic_return" in values and episode_line_due:
             self.last_episode_line = time.time()
@@ -1442,9 +1499,10 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
     """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
     (a flag newer than the checkpoint takes this run's value). Run refuses a run shorter than the checkpoint's
     once its length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
-    stored = checkpoint["args"]
-    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
-              for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
+    stored, given = vars(resolve(Args(**checkpoint_flags(checkpoint)))), checkpoint["args"]  # as resolved: None
+    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"  # and the method's value are the same
+              for k, v in sorted(vars(resolve(args)).items()) if k not in RESUMABLE_FLAGS and k in given
+              and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")
@@ -1568,9 +1626,8 @@ def evaluate_saved(opts: EvaluateArgs) -> list:
     for --episodes with its mean action; prints the returns as one JSON line and returns them."""
     require(opts.episodes >= 1, "--episodes", "an integer >= 1", opts.episodes)
     saved = load_checkpoint(opts.path, SCRIPT, "cpu", flag="PATH")  # a model file or a checkpoint: same checks
-    known = vars(Args())
-    args = replace(task_defaults(Args(**{k: v for k, v in saved["args"].items() if k in known})),
-                   eval_episodes=opts.episodes)
+    args = replace(resolve(Args(**checkpoint_flags(saved))), eval_episodes=opts.episodes)
+    configure_rendering(opts.capture_video)  # before make_env imports dm_control
     env = make_env(args, opts.seed)
     agent = VisualScaleAC((3 * args.frame_stack, FRAME_SIZE, FRAME_SIZE), env.action_space.shape[0], args,
                           torch.device("cpu"))

@@ -9,9 +9,11 @@
 #   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
+import ast
 import ctypes
 import importlib.metadata
 import importlib.util
+import inspect
 import json
 import math
 import os
@@ -20,11 +22,12 @@ import random
 import signal
 import subprocess
 import sys
+import textwrap
 import time
 import uuid
 from contextlib import suppress
-from dataclasses import asdict, dataclass, field, replace
-from typing import Literal, Optional, get_args, get_origin, get_type_hints
+from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
+from typing import Annotated, Literal, Optional, Union, get_args, get_origin, get_type_hints
 
 import gymnasium as gym
 import numpy as np
@@ -34,7 +37,6 @@ import torch.nn.functional as F
 import tyro
 from tqdm import tqdm
 
-SCRIPT = "scaleac_state"  # checkpoints name the script that wrote them
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log sigma
 SR_SAC_LOG_STD_RANGE = (-10.0, 2.0)  # SR-SAC's log sigma range, reached through a tanh
 ORTHOGONAL_GAIN = math.sqrt(2.0)  # SR-SAC's (jaxrl's) default_init scale
@@ -49,28 +51,30 @@ class Args:
     `python scaleac_state.py evaluate --help`: a saved model's returns."""
 
     # Algorithm 1
-    method: Optional[Literal["scaleac", "redq", "scaleac-no-sp", "scaleac-no-ras"]] = None
-    """one of the paper's methods (METHODS, below): its flags become the defaults, a flag typed still wins"""
+    method: Literal["scaleac", "redq", "scaleac-no-sp", "scaleac-no-ras"] = "scaleac"
+    """the paper's method: it decides each setting below left unset (None; the README's table, docs/scaleac_state.md)"""
     env_id: str = "Hopper-v5"
     """a Gymnasium MuJoCo id (Hopper-v5, Humanoid-v5, ...) or a DeepMind Control task as domain-task (dog-run)"""
     total_timesteps: Optional[int] = None
-    """env steps (None: the task's as REDQ, SR-SAC ran it: Hopper 125k, HalfCheetah 400k, MuJoCo 300k, DMC 1M)"""
-    replay_ratio: int = 64
-    """N_RR: critic updates per env step (Line 5; an integer; fractional ratios: scaleac_pixel.py)"""
+    """env steps (None: the task's, as REDQ and the paper ran it: Hopper 125k, HalfCheetah 400k, MuJoCo 300k, DMC
+    walker-* 200k (Appendix D), DMC 1M)"""
+    replay_ratio: Optional[int] = None
+    """N_RR: critic updates per env step (Line 5; None: ScaleAC 64, 256 on DMC humanoid-*; REDQ 20; an integer,
+    fractions: scaleac_pixel.py)"""
     policy_update_interval: Optional[int] = None
     """T_theta: actor update every T_theta critic updates and at each env step's last (Line 14; None: 20, 1 on DMC)"""
     num_critics: int = 10
     """N: critics in the ensemble"""
     num_min_critics: int = 2
     """M: distinct target critics drawn per minibatch for the in-target minimum (Eq. (9))"""
-    amplitude_scaling: bool = True
-    """random amplitude scaling of s and s' in every sampled minibatch (Line 7)"""
+    amplitude_scaling: Optional[bool] = None
+    """random amplitude scaling of s and s' in every sampled minibatch (Line 7; None: on, off for REDQ and w/o RAS)"""
     ras_low: float = 0.8
     """z_a: lower bound of the amplitude z ~ U(z_a, z_b)"""
     ras_high: float = 1.2
     """z_b: upper bound of the amplitude z ~ U(z_a, z_b)"""
-    shrink_perturb: bool = True
-    """periodic Shrink & Perturb towards the stored initial parameters (Lines 18-19)"""
+    shrink_perturb: Optional[bool] = None
+    """periodic Shrink & Perturb towards the stored initial parameters (Lines 18-19; None: on, off for REDQ, w/o S&P)"""
     shrink_perturb_interval: int = 2000
     """T_R: env steps between two Shrink & Perturb events (fires when t mod T_R = 0)"""
     shrink_perturb_alpha: float = 0.8
@@ -122,8 +126,8 @@ class Args:
     """replay samples scored by the dormant metric (at least 256)"""
     log_interval: int = 100
     """env steps between two logs of losses and SPS"""
-    exp_name: str = "scaleac_state"
-    """the name of this experiment (part of the run name)"""
+    exp_name: Optional[str] = None
+    """the name of this experiment (part of the run name; the W&B group; None: the method's name)"""
     run_name: Optional[str] = None
     """the run directory's name under runs/ (None: {env_id}__{exp_name}__{seed}__{unix time}; not one in use)"""
     track: bool = False
@@ -166,48 +170,57 @@ class Args:
             self.env_id = self.env_id.removeprefix("dm_control/").removesuffix("-v0")
 
 
-# The paper's methods this script runs, by name (--method NAME), each with the flags it sets (the README's table).
-METHODS = {"scaleac": {}, "redq": dict(replay_ratio=20, policy_update_interval=20, shrink_perturb=False,
-                                       amplitude_scaling=False),
-           "scaleac-no-sp": dict(shrink_perturb=False), "scaleac-no-ras": dict(amplitude_scaling=False)}  # ablations
-
-
 # ---------------------------------------------------------------------------------------------
-# Suite defaults: the paper's App. C, and the settings of the codebase it ran each suite on (App. B)
+# The settings a run uses: the method's, the task's and the suite's, in one place (resolve)
 # ---------------------------------------------------------------------------------------------
-# REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere
+# The paper's methods this script runs (--method NAME), each with the settings it decides (the README's table)
+METHODS = {"scaleac": dict(replay_ratio=64, shrink_perturb=True, amplitude_scaling=True),
+           "redq": dict(replay_ratio=20, policy_update_interval=20, shrink_perturb=False, amplitude_scaling=False),
+           "scaleac-no-sp": dict(replay_ratio=64, shrink_perturb=False, amplitude_scaling=True),  # the ablations
+           "scaleac-no-ras": dict(replay_ratio=64, shrink_perturb=True, amplitude_scaling=False)}
+# Section 4.3: "For the humanoid-series tasks, we found that a replay ratio of 256 works best for ScaleAC"
+# (64, its default, on the dog series); a DMC domain -> the methods it changes -> their settings there
+DMC_DOMAIN_SETTINGS = {"humanoid": {method: dict(replay_ratio=256) for method in
+                                    ("scaleac", "scaleac-no-sp", "scaleac-no-ras")}}
+# REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere; SR-SAC's -|A|/2 on DMC
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
-# run lengths in env steps: REDQ's (MBPO's epochs of 1,000 steps), 300k elsewhere on MuJoCo, SR-SAC's 1M on DMC
-MBPO_TIMESTEPS, MUJOCO_TIMESTEPS, DMC_TIMESTEPS = {"Hopper": 125_000, "HalfCheetah": 400_000}, 300_000, 1_000_000
+# run lengths in env steps, by MuJoCo task or DMC domain: REDQ's code (mbpo_epoches, epochs of 1,000 steps) for
+# the MuJoCo tasks it ran, Appendix D's 0.2 million for the DMC walker series; else MUJOCO_ or DMC_TIMESTEPS
+RUN_LENGTHS = {"Hopper": 125_000, "HalfCheetah": 400_000, "Walker2d": 300_000, "Ant": 300_000, "Humanoid": 300_000,
+               "walker": 200_000}
+MUJOCO_TIMESTEPS = 300_000  # our choice for a MuJoCo task REDQ did not run: its length for the harder ones
+DMC_TIMESTEPS = 1_000_000  # SR-SAC's code (max_steps), which the paper ran DMC on (Appendix B)
+
+
+def training_device(args: Args) -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
 
 def is_dmc(env_id: str) -> bool:  # once the input checks passed, an id is a Gymnasium one or a DMC task
     return env_id not in gym.registry
 
 
-def suite_defaults(args: Args) -> Args:
-    """The Args a run uses: where a flag is None or auto, Appendix C's suite-dependent setting, or that
-    of the codebase the paper ran the suite on (MuJoCo: REDQ's, DMC: SR-SAC's; Appendix B)."""
+def method_settings(method: str, env_id: str) -> dict:
+    """What the --method decides on this task: its METHODS entry, its DMC domain's, and its name as --exp-name."""
+    domain = env_id.split("-")[0] if is_dmc(env_id) else None
+    return {**METHODS[method], **DMC_DOMAIN_SETTINGS.get(domain, {}).get(method, {}), "exp_name": method}
+
+
+def resolve(args: Args, act_dim: Optional[int] = None) -> Args:
+    """The Args a run uses. A setting left None (or auto) takes the --method's (method_settings), else the
+    suite's of Appendix C, else that of the codebase the paper ran the suite on (MuJoCo: REDQ's, DMC: SR-SAC's;
+    Appendix B); the entropy target needs |A| (`act_dim`, known once the env is made). train() and the agent
+    call it, so the command line, a Python caller and any harness run the same experiment for the same Args."""
     dmc = is_dmc(args.env_id)
-    return replace(
-        args,
-        total_timesteps=args.total_timesteps or (DMC_TIMESTEPS if dmc else MBPO_TIMESTEPS.get(
-            args.env_id.split("-v")[0], MUJOCO_TIMESTEPS)),
-        learning_starts=args.learning_starts if args.learning_starts is not None else (10_000 if dmc else 5000),
-        policy_update_interval=args.policy_update_interval or (1 if dmc else 20),
-        shrink_perturb_networks=args.shrink_perturb_networks if args.shrink_perturb_networks != "auto" else (
-            "critic+actor" if dmc else "critic"),
-        network_style=args.network_style if args.network_style != "auto" else ("sr-sac" if dmc else "redq"))
-
-
-def resolve_target_entropy(args: Args, act_dim: int) -> float:
-    """The temperature's entropy target, which needs |A| (known once the env is made): the flag, else
-    REDQ's MBPO values on MuJoCo (-|A| where it has none) and SR-SAC's -|A|/2 on DMC."""
-    if args.target_entropy is not None:
-        return args.target_entropy
-    if is_dmc(args.env_id):
-        return -act_dim / 2.0  # SR-SAC's DMC setting
-    return MBPO_TARGET_ENTROPY.get(args.env_id.split("-v")[0], -float(act_dim))
+    task = args.env_id.split("-")[0] if dmc else args.env_id.split("-v")[0]  # a DMC domain, a MuJoCo task's name
+    suite = dict(total_timesteps=RUN_LENGTHS.get(task, DMC_TIMESTEPS if dmc else MUJOCO_TIMESTEPS),
+                 learning_starts=10_000 if dmc else 5000, policy_update_interval=1 if dmc else 20,
+                 shrink_perturb_networks="critic+actor" if dmc else "critic",  # Appendix C
+                 network_style="sr-sac" if dmc else "redq")
+    if act_dim is not None:
+        suite["target_entropy"] = -act_dim / 2.0 if dmc else MBPO_TARGET_ENTROPY.get(task, -float(act_dim))
+    settings = {**suite, **method_settings(args.method, args.env_id)}
+    return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) in (None, "auto")})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -457,6 +470,7 @@ class ScaleAC:
     STATEFUL = ("actor", "qf", "qf_target", "q_optimizer", "actor_optimizer", "alpha_optimizer")  # state_dict's
 
     def __init__(self, obs_dim, act_dim, action_low, action_high, args: Args, device):
+        args = resolve(args, act_dim)  # the method's settings, should the caller not have resolved them
         self.args, self.device, style = args, device, args.network_style
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, style).to(device)
         # Line 1: N critics phi_i and targets phi_bar_i <- phi_i
@@ -597,9 +611,10 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
     """Runs (or resumes) one training run (Algorithm 1). Returns 0 at its end, or the signal that
     stopped it (SIGTERM, SIGINT, SIGUSR2) once this step's checkpoint is written."""
     with Run(args, run_dir) as run:  # appendix: input checks, resume, run directory, seeds, environments, logs
-        args, (env, eval_env) = run.args, run.envs  # args: every suite default resolved (suite_defaults)
-        device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        env, eval_env = run.envs
         obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+        args = resolve(args, act_dim)  # the settings of the method, the task and the suite (above)
+        device = training_device(args)
         agent = ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, device)  # Line 1
         rb = ReplayBuffer(min(args.buffer_size, args.total_timesteps), obs_dim, act_dim, device)
         action_scale, action_bias = agent.actor.action_scale.cpu().numpy(), agent.actor.action_bias.cpu().numpy()
@@ -681,6 +696,9 @@ def evaluate(actor: Actor, env, num_episodes: int, seed: int, frames: Optional[l
 # resume, logging, speed (compile, CUDA graphs, CPU allocator), non-finite guards, model files.
 # The definitions the scripts share are the same text in each (tests/test_shared_blocks.py).
 # =============================================================================================
+SCRIPT = "scaleac_state"  # checkpoints, model files and config.json name the script that wrote them
+
+
 # -- Environments ------------------------------------------------------------------------------
 class DMCEnv(gym.Env):
     """A DeepMind Control task as a Gymnasium env: the observation dict flattened in its spec's order,
@@ -766,19 +784,59 @@ OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed 
 
 def parse_args(argv: list) -> Args:
     """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
-    --method's flags, and with --resume the checkpoint's, are the defaults, so a flag typed now overrides
-    one (and on resume check_resume_flags judges it)."""
+    defaults are the --method's on the --env-id's task (method_settings), with --resume the checkpoint's, so
+    that --help shows them and a flag typed now overrides one (on resume check_resume_flags judges it)."""
     for name in (typed.split("=", 1)[0] for typed in argv):
         if name in OTHER_SPELLINGS:
             raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
-    args = tyro.cli(Args, args=argv)
-    if args.method:  # a preset: its flags as the defaults, its name as the run's --exp-name unless one is given
-        args = tyro.cli(Args, args=argv, default=Args(**{"exp_name": args.method, **METHODS[args.method],
-                                                          "method": args.method}))
-    if args.resume:
-        stored = load_checkpoint(args.resume, SCRIPT, "cpu")["args"]
-        args = tyro.cli(Args, args=argv, default=Args(**{k: v for k, v in stored.items() if k in vars(args)}))
-    return args
+    typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
+    if typed.resume:
+        defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
+    else:
+        defaults = method_defaults(Args(method=typed.method, env_id=typed.env_id))
+    return read_flags(argv, defaults)
+
+
+def method_defaults(args: Args) -> Args:
+    return replace(args, **method_settings(args.method, args.env_id))
+
+
+RUN_SETTINGS_FROM = "eval_interval"  # Args' fields from this one on are the run's (--help's second group)
+HELP_GROUPS = {"algorithm": "the paper's settings (Appendix C; None: resolved for the --method and --env-id)",
+               "run": "the run's settings: evaluation, logs, checkpoints, speed"}
+
+
+def read_flags(argv: list, defaults: Args) -> Args:
+    """tyro reads Args with `defaults` as theirs, the fields in HELP_GROUPS' two groups (their flags keep
+    their names), a default that is not None typed without None (so a bool keeps its --no- form)."""
+    hints, docs, groups = get_type_hints(Args), field_docs(Args), {group: [] for group in HELP_GROUPS}
+    group = "algorithm"
+    for name in (f.name for f in fields(Args)):
+        group = "run" if name == RUN_SETTINGS_FROM else group
+        kind, value = hints[name], getattr(defaults, name)
+        if value is not None and type(None) in get_args(kind):
+            kind = Union[tuple(k for k in get_args(kind) if k is not type(None))]
+        groups[group].append((name, Annotated[kind, tyro.conf.arg(help=docs.get(name))], field(default=value)))
+    parts = {group: make_dataclass(group, members) for group, members in groups.items()}
+    cli = make_dataclass("Args", [(group, Annotated[part, tyro.conf.arg(help=HELP_GROUPS[group])],
+                                   field(default_factory=part)) for group, part in parts.items()])
+    parsed = tyro.cli(cli, args=argv, prog=f"{SCRIPT}.py", description=Args.__doc__,
+                      config=(tyro.conf.OmitArgPrefixes,))
+    return Args(**{name: value for part in vars(parsed).values() for name, value in vars(part).items()})
+
+
+def field_docs(cls) -> dict:
+    """{field: the docstring below it} of a dataclass in this file (what tyro shows for a field)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {node.target.id: doc.value.value for node, doc in zip(body, body[1:]) if isinstance(node, ast.AnnAssign)
+            and isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant)}
+
+
+def checkpoint_flags(checkpoint: dict) -> dict:
+    """The flags a checkpoint's run was given, as this version's Args takes them (one from before --method
+    was a setting of its own ran the default method, all its settings given)."""
+    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    return {**stored, "method": stored.get("method") or Args().method}
 
 
 FLAG_RULES = [  # what each numeric flag must be
@@ -800,8 +858,10 @@ def check_flag_rules(args, rules: list) -> None:
     the command line, not in `Args(...)` from Python). None passes only where the field is Optional (a
     default resolved later), so `Args(replay_ratio=None)` is refused here, not deep in the run."""
     hints = get_type_hints(type(args))
+    literals = {name: kind for name, hint in hints.items() for kind in (hint, *get_args(hint))
+                if get_origin(kind) is Literal}  # Optional[Literal[...]] too
     choices = [(f"one of {', '.join(get_args(kind))}", lambda v, c=get_args(kind): v in c, [name])
-               for name, kind in hints.items() if get_origin(kind) is Literal]
+               for name, kind in literals.items()]
     given = [(f"a value of type {getattr(kind, '__name__', kind)}", lambda v: True, [name])
              for name, kind in hints.items()]
     for allowed, ok, names in choices + rules + given:
@@ -833,7 +893,7 @@ def validate_args(args: Args) -> Args:
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
     require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
     check_env_id(args.env_id)
-    resolved = suite_defaults(args)  # what the flags mean together, with the suite defaults resolved
+    resolved = resolve(args)  # what the flags mean together, every setting but the entropy target resolved
     require(resolved.learning_starts < resolved.total_timesteps, "--learning-starts",
             f"smaller than --total-timesteps ({resolved.total_timesteps}), or no update is ever made",
             resolved.learning_starts)
@@ -859,35 +919,34 @@ class Run:
 
     def __init__(self, args: Args, run_dir: Optional[str] = None):
         self.checkpoint = load_checkpoint(args.resume, SCRIPT, "cpu") if args.resume else None
-        if self.checkpoint:
-            check_resume_flags(args, self.checkpoint)
-            run_dir = os.path.dirname(self.checkpoint["path"])
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
         if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
+            check_resume_flags(args, self.checkpoint)
+            run_dir = os.path.dirname(self.checkpoint["path"])
             step = self.checkpoint["run"]["global_step"]
             require(resolved.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step "
                     f"({step})", resolved.total_timesteps)
-        self.dir = run_dir or new_run_dir(args)
+        self.dir = run_dir or new_run_dir(resolved)
         self.path = os.path.join(self.dir, CHECKPOINT_NAME)
         check_run_dir(self.dir, self.path, resuming=self.checkpoint is not None)
         if args.num_threads:
             torch.set_num_threads(args.num_threads)
         seed_everything(args.seed, args.torch_deterministic)
-        self.device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        self.device = training_device(args)
         # one precision for every layer: torch's defaults are TF32 convolutions but FP32 matmuls
         torch.backends.cuda.matmul.allow_tf32 = torch.backends.cudnn.allow_tf32 = args.tf32
         if self.device.type == "cpu":
             keep_freed_cpu_memory()
         self.envs = (make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps),
                      make_env(args.env_id, args.seed + EVAL_SEED_OFFSET, args.capture_video, args.max_episode_steps))
-        act_dim = self.envs[0].action_space.shape[0]
-        self.flags, self.args = args, replace(resolved, target_entropy=resolve_target_entropy(resolved, act_dim))
+        # the settings train() resolves (for the logs, the checks, the bar), and the flags as given (config.json)
+        self.flags, self.args = args, resolve(args, act_dim=self.envs[0].action_space.shape[0])
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
         # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
         from torch.utils.tensorboard import SummaryWriter
-        defaults_used = {"suite": "dmc" if is_dmc(self.args.env_id) else "mujoco",
+        defaults_used = {"suite": "mujoco" if dmc_task(self.args.env_id) is None else "dmc",
                     **{k: v for k, v in vars(self.args).items() if v != getattr(self.flags, k)}}
         # the W&B run: an id of its own from the run's first start, the checkpoint's on --resume, so another run
         # of the same name (a trial grid in another folder) never appends to it; grouped by method
@@ -1196,9 +1255,10 @@ def check_resume_flags(args: Args, checkpoint: dict) -> None:
     """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
     (a flag newer than the checkpoint takes this run's value). Run refuses a run shorter than the checkpoint's
     once its length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
-    stored = checkpoint["args"]
-    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"
-              for k, v in sorted(vars(args).items()) if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
+    stored, given = vars(resolve(Args(**checkpoint_flags(checkpoint)))), checkpoint["args"]  # as resolved: None
+    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"  # and the method's value are the same
+              for k, v in sorted(vars(resolve(args)).items()) if k not in RESUMABLE_FLAGS and k in given
+              and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")
@@ -1296,8 +1356,7 @@ def evaluate_saved(opts: EvaluateArgs) -> list:
     for --episodes with its mean action; prints the returns as one JSON line and returns them."""
     require(opts.episodes >= 1, "--episodes", "an integer >= 1", opts.episodes)
     saved = load_checkpoint(opts.path, SCRIPT, "cpu", flag="PATH")  # a model file or a checkpoint: same checks
-    known = vars(Args())
-    args = suite_defaults(Args(**{k: v for k, v in saved["args"].items() if k in known}))
+    args = resolve(Args(**checkpoint_flags(saved)))
     configure_rendering(opts.capture_video)
     env = make_env(args.env_id, opts.seed, opts.capture_video, args.max_episode_steps)
     low, high = env.action_space.low, env.action_space.high

@@ -71,11 +71,11 @@ def rows() -> dict:
     torch.manual_seed(0)
     obs_dim, act_dim = HUMANOID
     out = {}
-    args = replace(sac_rr.suite_defaults(sac_rr.Args(env_id="Humanoid-v5")), target_entropy=-float(act_dim))
+    args = replace(sac_rr.resolve(sac_rr.Args(env_id="Humanoid-v5")), target_entropy=-float(act_dim))
     sac = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU)
     critic, both = state_steps(sac_rr, sac, obs_dim, act_dim, args)
     out["sac_rr Humanoid, critic update"], out["sac_rr Humanoid, critic + actor update"] = count(critic), count(both)
-    args = replace(scaleac_state.suite_defaults(scaleac_state.Args(env_id="Humanoid-v5")),
+    args = replace(scaleac_state.resolve(scaleac_state.Args(env_id="Humanoid-v5")),
                    target_entropy=-float(act_dim))
     agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, CPU)
     critic, both = state_steps(scaleac_state, agent, obs_dim, act_dim, args)
@@ -85,7 +85,7 @@ def rows() -> dict:
     out["scaleac_state Humanoid N=10, non-finite check (per env step)"] = count(
         non_finite_check(scaleac_state, agent, stats))
     # the op count does not depend on the batch size
-    args = scaleac_pixel.task_defaults(scaleac_pixel.Args(batch_size=32))
+    args = scaleac_pixel.resolve(scaleac_pixel.Args(batch_size=32))
     agent = scaleac_pixel.VisualScaleAC((9, 84, 84), 6, args, CPU)
     rb = scaleac_pixel.FrameReplayBuffer(500, (3, 84, 84), 6, 3, 3, 0.99, CPU)
     rng = np.random.default_rng(0)

@@ -24,7 +24,7 @@ SR_SAC = dict(replay_ratio=128, reset_interval=2_560_000)  # the paper's SR-SAC 
 
 
 def run_length(env_id: str) -> int:  # the task's --total-timesteps when the flag is not given
-    return scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id)).total_timesteps
+    return scaleac_state.resolve(scaleac_state.Args(env_id=env_id)).total_timesteps
 
 
 def shrink_perturb_steps(env_id: str, total: int) -> list:
@@ -39,7 +39,7 @@ def sr_sac_reset_steps(env_id: str, total: int) -> list:
 def reset_steps(args, last_step: int) -> list:
     """sac_rr.train's bookkeeping: replay_ratio updates at each step after learning_starts, then reset_is_due
     (on the Args with the suite defaults resolved, as train's)."""
-    args = sac_rr.suite_defaults(args)
+    args = sac_rr.resolve(args)
     since, resets = 0, []
     for step in range(1, last_step + 1):
         if step > args.learning_starts:
@@ -62,7 +62,7 @@ def main() -> None:
     fig, axes = plt.subplots(len(SUITES), 1, figsize=(10, 3.2), constrained_layout=True)
     for ax, (title, env_id) in zip(axes, SUITES.items()):
         total = run_length(env_id)
-        learning_starts = scaleac_state.suite_defaults(scaleac_state.Args(env_id=env_id)).learning_starts
+        learning_starts = scaleac_state.resolve(scaleac_state.Args(env_id=env_id)).learning_starts
         events = shrink_perturb_steps(env_id, total)
         resets = sr_sac_reset_steps(env_id, total)
         trained = [t for t in events if t > learning_starts]

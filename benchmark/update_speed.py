@@ -270,7 +270,7 @@ def fill(buffer_add, obs_dim, act_dim, n=20_000):
 def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ratio=None):
     extra = extra or {}
     replay_ratio = replay_ratio or (policy_update_interval if policy_update_interval > 1 else 20)
-    args = replace(scaleac_state.suite_defaults(scaleac_state.Args(replay_ratio=replay_ratio, **extra)),
+    args = replace(scaleac_state.resolve(scaleac_state.Args(replay_ratio=replay_ratio, **extra)),
                    target_entropy=-float(act_dim))
     agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE)
     rb = scaleac_state.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
@@ -292,7 +292,7 @@ def make_scaleac(obs_dim, act_dim, policy_update_interval, extra=None, replay_ra
 
 
 def make_sac(obs_dim, act_dim, extra=None):  # the MuJoCo default: the actor on the critics' mean (REDQ's code)
-    args = replace(sac_rr.suite_defaults(sac_rr.Args(**(extra or {}))), target_entropy=-float(act_dim))
+    args = replace(sac_rr.resolve(sac_rr.Args(**(extra or {}))), target_entropy=-float(act_dim))
     agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, DEVICE)
     rb = sac_rr.ReplayBuffer(20_000, obs_dim, act_dim, DEVICE)
     fill(rb.add, obs_dim, act_dim)
@@ -327,7 +327,7 @@ def make_plain(obs_dim, act_dim, num_critics, policy_update_interval, min_policy
 
 
 def make_pixel(act_dim=4):
-    args = scaleac_pixel.task_defaults(scaleac_pixel.Args(batch_size=256))
+    args = scaleac_pixel.resolve(scaleac_pixel.Args(batch_size=256))
     agent = scaleac_pixel.VisualScaleAC((9, 84, 84), act_dim, args, DEVICE)
     rb = scaleac_pixel.FrameReplayBuffer(5000, (3, 84, 84), act_dim, 3, 3, 0.99, DEVICE)
     rng = np.random.default_rng(0)
@@ -405,7 +405,7 @@ def checkpoint_fixed_bytes():
     """Bytes of a checkpoint's agent part (networks, targets, initial parameters, Adam moments) with
     default flags; the replay buffer adds a fixed number of bytes per stored transition."""
     def state_agent(obs_dim, act_dim):
-        args = replace(scaleac_state.suite_defaults(scaleac_state.Args()), target_entropy=-1.0)
+        args = replace(scaleac_state.resolve(scaleac_state.Args()), target_entropy=-1.0)
         agent = scaleac_state.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
         rb = scaleac_state.ReplayBuffer(1000, obs_dim, act_dim, "cpu")
         fill(rb.add, obs_dim, act_dim, n=1000)
@@ -416,7 +416,7 @@ def checkpoint_fixed_bytes():
 
     rows = {f"scaleac_state {name}": (state_agent(*SIZES[name]), (2 * SIZES[name][0] + SIZES[name][1] + 2) * 4)
             for name in ("Hopper", "Humanoid")}
-    sac_args = replace(sac_rr.suite_defaults(sac_rr.Args()), target_entropy=-3.0)
+    sac_args = replace(sac_rr.resolve(sac_rr.Args()), target_entropy=-3.0)
     sac = sac_rr.SAC(11, 3, -np.ones(3), np.ones(3), sac_args, torch.device("cpu"))
     rb = sac_rr.ReplayBuffer(1000, 11, 3, "cpu")
     fill(rb.add, 11, 3, n=1000)

@@ -139,11 +139,9 @@ def trained(module, args, run_dir=None) -> dict:
 
 
 def resolved_args(module, args, act_dim: int):
-    """The Args a run of `module` makes for an env of `act_dim` action dimensions: its suite (task) defaults
-    resolved, as Run does, for tests that build an agent without a run."""
-    import dataclasses
+    """The Args a run of `module` makes for an env of `act_dim` action dimensions (its `resolve`, as train()
+    calls it), for tests that build an agent without a run."""
+    import inspect
 
-    if hasattr(module, "task_defaults"):
-        return module.task_defaults(args)
-    resolved = module.suite_defaults(args)
-    return dataclasses.replace(resolved, target_entropy=module.resolve_target_entropy(resolved, act_dim))
+    return module.resolve(args, act_dim) if "act_dim" in inspect.signature(module.resolve).parameters \
+        else module.resolve(args)

@@ -37,7 +37,7 @@ def assert_state_agents_close(eager, compiled) -> None:
 
 def build_scaleac(compile_flag):
     torch.manual_seed(0)
-    args = sa.suite_defaults(sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3,
+    args = sa.resolve(sa.Args(num_critics=4, hidden_dim=32, batch_size=32, replay_ratio=3,
                                      policy_update_interval=2, compile=compile_flag))
     args = replace(args, target_entropy=-2.0)
     agent = sa.ScaleAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
@@ -74,7 +74,7 @@ def test_compiled_sac_update_matches_eager(inductor_uses_torch_random):
     agents = []
     for compile_flag in (False, True):
         torch.manual_seed(0)
-        args = sac_rr.suite_defaults(sac_rr.Args(hidden_dim=32, batch_size=32, compile=compile_flag))
+        args = sac_rr.resolve(sac_rr.Args(hidden_dim=32, batch_size=32, compile=compile_flag))
         args = replace(args, target_entropy=-2.0)
         agent = sac_rr.SAC(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
         rb = fill_state_buffer(sac_rr.ReplayBuffer(200, 5, 2, "cpu"), 200, 5, 2)
@@ -100,7 +100,7 @@ def test_compiled_pixel_update_matches_eager(inductor_uses_torch_random):
     results = []
     for compile_flag in (False, True):
         torch.manual_seed(0)
-        args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8,
+        args = px.resolve(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8,
                                         compile=compile_flag))
         agent = px.VisualScaleAC((9, 32, 32), 2, args, torch.device("cpu"))  # small frames: a quick compile
         rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, torch.device("cpu")), act_dim=2)
@@ -145,7 +145,7 @@ def test_dynamo_splits_an_update_into_a_bounded_number_of_graphs(module):
     breaks (a host read, an untraceable call) raises the count above today's."""
     torch.manual_seed(0)
     args = module.Args(hidden_dim=16, batch_size=16, **({"num_critics": 3} if module is sa else {}))
-    args = replace(module.suite_defaults(args), target_entropy=-2.0)
+    args = replace(module.resolve(args), target_entropy=-2.0)
     cls = module.SAC if module is sac_rr else module.ScaleAC
     agent = cls(5, 2, -np.ones(2), np.ones(2), args, torch.device("cpu"))
     rb = fill_state_buffer(module.ReplayBuffer(100, 5, 2, "cpu"), 100, 5, 2)

@@ -39,7 +39,7 @@ STATE_PROBE = COMMON + r"""
 import scaleac_state as S
 if tuned:
     S.keep_freed_cpu_memory()
-args = S.suite_defaults(S.Args(replay_ratio=5, policy_update_interval=5))  # the default sizes: N = 10, 2x256, batch 256
+args = S.resolve(S.Args(replay_ratio=5, policy_update_interval=5))  # the default sizes: N = 10, 2x256, batch 256
 args = dataclasses.replace(args, target_entropy=-3.0)
 agent = S.ScaleAC(11, 3, -np.ones(3), np.ones(3), args, torch.device("cpu"))
 rb = S.ReplayBuffer(2000, 11, 3, "cpu")
@@ -70,7 +70,7 @@ import scaleac_pixel as P
 if tuned:
     P.keep_freed_cpu_memory()
 device = torch.device("cpu")
-args = P.task_defaults(P.Args(batch_size=256))  # the encoder's activations at batch 256: above glibc's mmap thresholds
+args = P.resolve(P.Args(batch_size=256))  # the encoder's activations at batch 256: above glibc's mmap thresholds
 agent = P.VisualScaleAC((9, 84, 84), 1, args, device)
 rb = P.FrameReplayBuffer(600, (3, 84, 84), 1, 3, 3, 0.99, device)
 rb.add_first(rng.integers(0, 256, (3, 84, 84), dtype=np.uint8))

@@ -89,7 +89,7 @@ def pixel_step(initial_capacity=16_384):
     # deterministic cuDNN: the eager replay of the same update must agree to the tolerance below,
     # which a non-deterministic convolution backward can exceed after an Adam step
     torch.backends.cudnn.deterministic, torch.backends.cudnn.benchmark = True, False
-    args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True))
+    args = px.resolve(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, cudagraphs=True))
     agent = px.VisualScaleAC((9, 32, 32), 2, args, CUDA)
     rb = px.FrameReplayBuffer(2000, (3, 32, 32), 2, 3, 3, 0.99, CUDA, initial_capacity=initial_capacity)
     fill_pixel_buffer(rb, act_dim=2)

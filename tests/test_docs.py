@@ -287,7 +287,7 @@ def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monk
     for env_id in timeline.SUITES.values():
         total = timeline.run_length(env_id)
         events = timeline.shrink_perturb_steps(env_id, total)
-        learning_starts = sa.suite_defaults(sa.Args(env_id=env_id)).learning_starts
+        learning_starts = sa.resolve(sa.Args(env_id=env_id)).learning_starts
         trained_events = [t for t in events if t > learning_starts]
         resets = timeline.sr_sac_reset_steps(env_id, total)
         said.append((len(events), len(trained_events), learning_starts, resets))
@@ -298,7 +298,7 @@ def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monk
     assert (f"{dmc_events} events, {dmc_trained} after the {dmc_start:,} random steps, and {len(dmc_resets)} resets "
             f"from {dmc_resets[0] // 1000}k to {dmc_resets[-1] // 1000}k") in text
     assert f"S&P fires at every multiple of 2,000: {mujoco_events} events" in text
-    lengths = {env_id: sa.suite_defaults(sa.Args(env_id=env_id)).total_timesteps // 1000 for env_id in
+    lengths = {env_id: sa.resolve(sa.Args(env_id=env_id)).total_timesteps // 1000 for env_id in
                ("Humanoid-v5", "Walker2d-v5", "Ant-v5", "Hopper-v5")}
     assert set(list(lengths.values())[:3]) == {timeline.run_length("Humanoid-v5") // 1000}
     assert (f"(Humanoid-v5 for {lengths['Humanoid-v5']}k env steps, the length `--total-timesteps` resolves to when "
@@ -306,7 +306,7 @@ def test_the_worked_numbers_of_learn_md_are_the_scripts_schedules(tmp_path, monk
     assert f"It prints: MuJoCo (Humanoid-v5, {lengths['Humanoid-v5']}k env steps)" in text
     assert f"so {mujoco_trained} act on trained critics" in text
 
-    args = sa.suite_defaults(sa.Args(env_id="Hopper-v5"))
+    args = sa.resolve(sa.Args(env_id="Hopper-v5"))
     rr, batch, interval = args.replay_ratio, args.batch_size, args.shrink_perturb_interval
     assert (rr, args.policy_update_interval, args.num_critics) == (64, 20, 10)
     # one env step of train() at these ratios (small networks): which updates also step the actor

@@ -50,7 +50,7 @@ def batch(g, obs_dim, act_dim, batch_size=64):
 def test_scaleac_update_equals_plain_redq(policy_update_interval):
     torch.manual_seed(0)
     obs_dim, act_dim, n = 6, 2, 5
-    args = replace(sa.suite_defaults(sa.Args(num_critics=n, num_min_critics=2, hidden_dim=32)), target_entropy=-2.0)
+    args = replace(sa.resolve(sa.Args(num_critics=n, num_min_critics=2, hidden_dim=32)), target_entropy=-2.0)
     agent = sa.ScaleAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
     plain = update_speed.PlainREDQ(obs_dim, act_dim, num_critics=n, num_min=2, hidden=32, target_entropy=-2.0)
     copy_into_plain(agent, plain)
@@ -74,7 +74,7 @@ def test_sac_update_equals_plain_sac(actor_q):
     MuJoCo default; min: SR-SAC's and CleanRL's SAC, the DMC default."""
     torch.manual_seed(0)
     obs_dim, act_dim = 5, 3
-    args = replace(sac_rr.suite_defaults(sac_rr.Args(hidden_dim=32, actor_q=actor_q)), target_entropy=-3.0)
+    args = replace(sac_rr.resolve(sac_rr.Args(hidden_dim=32, actor_q=actor_q)), target_entropy=-3.0)
     agent = sac_rr.SAC(obs_dim, act_dim, -np.ones(act_dim), np.ones(act_dim), args, torch.device("cpu"))
     plain = update_speed.PlainREDQ(obs_dim, act_dim, num_critics=2, num_min=2, hidden=32, target_entropy=-3.0,
                                    min_policy=actor_q == "min")

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import ROOT, checkpoints_doc_snippet, fill_pixel_buffer, read_scalars, trained
+from conftest import ROOT, checkpoints_doc_snippet, fill_pixel_buffer, read_scalars, resolved_args, trained
 
 sys.path.insert(0, os.path.join(ROOT, "benchmark"))
 from timeline import reset_steps  # noqa: E402  train's reset bookkeeping, as the timeline figure replays it
@@ -191,7 +191,7 @@ def test_sr_sac_reset_points_equal_the_reference_loops_at_every_ratio_of_its_swe
     (RR 128: 30000, 55000, 80000 on both; without the head start DMC would wait for 35000, and with
     it MuJoCo would reset at 25000)."""
     args = sac_rr.Args(env_id=env_id, replay_ratio=replay_ratio, reset_interval=2_560_000)
-    learning_starts = sac_rr.suite_defaults(args).learning_starts
+    learning_starts = sac_rr.resolve(args).learning_starts
     last_step = learning_starts + 3 * 2_560_000 // replay_ratio + 20_000  # three resets and more
     dmc = env_id == "humanoid-run"
     expected = sr_sac_reset_steps(replay_ratio, start_training=learning_starts, last_step=last_step,
@@ -248,8 +248,7 @@ def test_sac_policy_update_interval_follows_redq(monkeypatch):
 # Suite defaults of the codebases the paper ran on
 # ------------------------------------------------------------------------------------------
 def suite_defaults_with_entropy(module, args, act_dim: int) -> dict:
-    return {**vars(module.suite_defaults(args)), "target_entropy": module.resolve_target_entropy(args, act_dim),
-            "dmc": module.is_dmc(args.env_id)}
+    return {**vars(module.resolve(args, act_dim)), "dmc": module.is_dmc(args.env_id)}
 
 
 def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
@@ -263,9 +262,10 @@ def test_suite_defaults_learning_starts_and_target_entropy(monkeypatch):
         given = suite_defaults_with_entropy(
             module, module.Args(env_id="humanoid-run", learning_starts=7, target_entropy=-3.0), act_dim=21)
         assert (given["learning_starts"], given["target_entropy"]) == (7, -3.0)
-    # the run uses what suite_defaults resolves (a stand-in resolves 37 for the 10000 above, checked there)
-    resolve = sac_rr.suite_defaults
-    monkeypatch.setattr(sac_rr, "suite_defaults", lambda args: dataclasses.replace(resolve(args), learning_starts=37))
+    # the run uses what resolve resolves (a stand-in resolves 37 for the 10000 above, checked there)
+    resolve = sac_rr.resolve
+    monkeypatch.setattr(sac_rr, "resolve", lambda args, act_dim=None: dataclasses.replace(resolve(args, act_dim),
+                                                                                        learning_starts=37))
     out = trained(sac_rr, state_args(sac_rr, env_id="cartpole-swingup", total_timesteps=40, learning_starts=None,
                                   batch_size=16, replay_ratio=1))
     assert out["critic_updates"] == 3 and out["resolved"]["learning_starts"] == 37
@@ -285,7 +285,7 @@ def test_sac_actor_q_follows_the_suites_codebase(env_id, expected, tmp_path):
     table = text[text.tag == "hyperparameters"].value.iloc[0]
     assert f"|resolved_actor_q|{expected}|" in table
     other = {"mean": "min", "min": "mean"}[expected]
-    assert sac_rr.suite_defaults(sac_rr.Args(env_id=env_id, actor_q=other)).actor_q == other
+    assert sac_rr.resolve(sac_rr.Args(env_id=env_id, actor_q=other)).actor_q == other
 
 
 # ------------------------------------------------------------------------------------------
@@ -303,9 +303,9 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
     head: gain 1), zero biases, log sigma squashed into [-10, 2] by a tanh. On MuJoCo (REDQ's code):
     Xavier-uniform weights, log sigma clamped into [-20, 2]. An explicit --network-style wins."""
     torch.manual_seed(0)
-    assert module.suite_defaults(module.Args(env_id="cheetah-run")).network_style == "sr-sac"
-    assert module.suite_defaults(module.Args(env_id="Hopper-v5")).network_style == "redq"
-    assert module.suite_defaults(module.Args(env_id="cheetah-run", network_style="redq")).network_style == "redq"
+    assert module.resolve(module.Args(env_id="cheetah-run")).network_style == "sr-sac"
+    assert module.resolve(module.Args(env_id="Hopper-v5")).network_style == "redq"
+    assert module.resolve(module.Args(env_id="cheetah-run", network_style="redq")).network_style == "redq"
     actor = module.Actor(17, 6, 64, -np.ones(6), np.ones(6), "sr-sac")
     for layer, gain in [(actor.fc1, math.sqrt(2)), (actor.fc2, math.sqrt(2)), (actor.fc_mean, math.sqrt(2)),
                         (actor.fc_log_std, 1.0)]:
@@ -334,18 +334,17 @@ def test_dmc_networks_are_sr_sacs_and_mujoco_networks_redqs(module):
 
 
 @pytest.mark.parametrize("name", sorted(SCRIPTS))
-def test_a_run_resolves_its_defaults_once(monkeypatch, tmp_path, name, rendering):
-    """Issue 12: every value resolved once. The check, the run and its logs use one resolution
-    (validate_args'), so a second call (e.g. one in train that could disagree with the check) fails."""
+def test_a_run_resolves_its_settings_one_way(tmp_path, name, rendering):
+    """Issue 12, then 44: the check, the run's logs and the agent see one resolution of the flags: the
+    harness's Args (config.json's), the Args the agent trains with and `resolve` called here agree."""
     module = SCRIPTS[name]
-    resolver = "task_defaults" if module is px else "suite_defaults"
-    calls, real = [], getattr(module, resolver)
-    monkeypatch.setattr(module, resolver, lambda args: calls.append(args.env_id) or real(args))
     args = pixel_args(total_timesteps=45) if module is px else state_args(module, total_timesteps=110)
     out = trained(module, args, run_dir=str(tmp_path / "run"))
-    expected = vars(real(args))
-    assert len(calls) == 1 and {key: out["resolved"][key] for key in expected if key != "target_entropy"} == {
-        key: value for key, value in expected.items() if key != "target_entropy"}
+    expected = resolved_args(module, args, act_dim=out["agent"].actor.fc_mean.out_features if module is not px
+                             else 1)
+    assert out["resolved"] == vars(expected) == vars(out["agent"].args)
+    assert all(value is not None and value != "auto" for name, value in vars(expected).items()
+               if name in {"replay_ratio", "total_timesteps", "exp_name", "learning_starts"})
 
 
 def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path, rendering):
@@ -371,20 +370,20 @@ def test_drqv2_exploration_schedule_and_the_noise_act_adds(monkeypatch, tmp_path
 
 
 def test_drqv2_task_overrides_and_difficulty():
-    walker = px.task_defaults(px.Args(env_id="walker-stand"))
+    walker = px.resolve(px.Args(env_id="walker-stand"))
     assert (walker.n_step, walker.batch_size, px.difficulty("walker-stand"), walker.std_schedule_steps) == (
         1, 512, "easy", 100_000)
-    hopper = px.task_defaults(px.Args(env_id="hopper-hop"))
+    hopper = px.resolve(px.Args(env_id="hopper-hop"))
     assert (hopper.n_step, hopper.batch_size, px.difficulty("hopper-hop"), hopper.std_schedule_steps) == (
         3, 256, "medium", 500_000)
-    reacher = px.task_defaults(px.Args(env_id="reacher-hard"))
+    reacher = px.resolve(px.Args(env_id="reacher-hard"))
     assert (reacher.n_step, reacher.batch_size, px.difficulty("reacher-hard")) == (3, 256, "medium")
     assert px.difficulty("reacher-easy") == "medium"
-    assert px.task_defaults(px.Args(env_id="quadruped-run")).buffer_size == 100_000
-    assert px.task_defaults(px.Args(env_id="walker-run")).n_step == 1
-    humanoid = px.task_defaults(px.Args(env_id="humanoid-walk"))
+    assert px.resolve(px.Args(env_id="quadruped-run")).buffer_size == 100_000
+    assert px.resolve(px.Args(env_id="walker-run")).n_step == 1
+    humanoid = px.resolve(px.Args(env_id="humanoid-walk"))
     assert (humanoid.lr, humanoid.feature_dim, px.difficulty("humanoid-walk")) == (8e-5, 100, "hard")
-    given = px.task_defaults(px.Args(env_id="walker-stand", n_step=3, batch_size=64))
+    given = px.resolve(px.Args(env_id="walker-stand", n_step=3, batch_size=64))
     assert (given.n_step, given.batch_size) == (3, 64)
 
 
@@ -392,49 +391,56 @@ def _grid_lengths(name: str) -> dict:  # a paper grid's explicit --total-timeste
     import json
 
     with open(os.path.join(ROOT, "benchmark", "sweeps", name)) as f:
-        return {env: int(flags.split()[-1]) for env, flags in json.load(f)["env_flags"].items()}
+        grid = json.load(f)
+    flags = grid.get("env_flags") or {env: grid["flags"] for env in grid["env_ids"]}  # per task, or the grid's
+    return {env: int(flags.split()[-1]) for env, flags in flags.items()}
 
 
 @pytest.mark.parametrize("module", [sac_rr, sa], ids=["sac_rr", "scaleac_state"])
 def test_the_run_length_is_the_tasks_in_the_papers_codebases(module, tmp_path, monkeypatch):
-    """--total-timesteps not given: REDQ's lengths on MuJoCo (mbpo_epoches x 1000; 300k, the paper's MuJoCo
-    length, where REDQ has none), SR-SAC's 1M on DMC, as the paper grids give them; a given flag wins; the
-    length and the replay it sizes are in config.json."""
-    lengths = {env: module.suite_defaults(module.Args(env_id=env)).total_timesteps for env in
+    """--total-timesteps not given: REDQ's lengths on MuJoCo (mbpo_epoches x 1000; 300k, our choice, where
+    REDQ has none), Appendix D's 0.2M on the DMC walker series, SR-SAC's 1M on the rest of DMC, as the paper
+    grids give them; a given flag wins; the length and the replay it sizes are in config.json."""
+    lengths = {env: module.resolve(module.Args(env_id=env)).total_timesteps for env in
                ("Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "InvertedPendulum-v5",
-                "dog-run", "humanoid-run")}
+                "dog-run", "humanoid-run", "walker-walk", "walker-run", "walker-stand")}
     assert lengths == {"Hopper-v5": 125_000, "HalfCheetah-v5": 400_000, "Walker2d-v5": 300_000, "Ant-v5": 300_000,
                        "Humanoid-v5": 300_000, "InvertedPendulum-v5": 300_000, "dog-run": 1_000_000,
-                       "humanoid-run": 1_000_000}
-    assert all(lengths[env] == steps for env, steps in _grid_lengths("paper_fig2.json").items())
-    assert module.suite_defaults(module.Args(env_id="Hopper-v5", total_timesteps=5000)).total_timesteps == 5000
+                       "humanoid-run": 1_000_000, "walker-walk": 200_000, "walker-run": 200_000,
+                       "walker-stand": 200_000}
+    for grid in ("paper_fig2.json", "paper_fig4.json", "paper_appD_walker.json"):
+        assert all(module.resolve(module.Args(env_id=env)).total_timesteps == steps
+                   for env, steps in _grid_lengths(grid).items()), grid
+    assert module.resolve(module.Args(env_id="Hopper-v5", total_timesteps=5000)).total_timesteps == 5000
     monkeypatch.chdir(tmp_path)
-    with module.Run(module.Args(env_id="InvertedPendulum-v5", progress_bar=False), str(tmp_path / "run")) as run:
-        assert run.args.total_timesteps == 300_000 and run.flags.total_timesteps is None
-        run.stop = signal.SIGINT  # leave without the final checkpoint
     import json
 
-    config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["flags"]["total_timesteps"] is None and config["resolved"]["total_timesteps"] == 300_000
-    assert config["replay_capacity"] == 300_000  # min(--buffer-size 1M, the run's length)
+    for env_id, length in [("InvertedPendulum-v5", 300_000), ("walker-walk" if module is sac_rr else "walker-run",
+                                                               200_000)]:
+        with module.Run(module.Args(env_id=env_id, progress_bar=False), str(tmp_path / env_id)) as run:
+            assert run.args.total_timesteps == length and run.flags.total_timesteps is None
+            run.stop = signal.SIGINT  # leave without the final checkpoint
+        config = json.loads((tmp_path / env_id / "config.json").read_text())
+        assert config["flags"]["total_timesteps"] is None and config["resolved"]["total_timesteps"] == length
+        assert config["replay_capacity"] == length  # min(--buffer-size 1M, the run's length)
 
 
 def test_the_pixel_run_length_is_drqv2s_frames_for_the_tasks_difficulty():
     """DrQ-v2's num_train_frames (easy 1.1M, medium 3.1M, hard 30.1M) over the action repeat, as the Figure 7
     grid gives them; a given flag wins."""
-    steps = {env: px.task_defaults(px.Args(env_id=env)).total_timesteps for env in
+    steps = {env: px.resolve(px.Args(env_id=env)).total_timesteps for env in
              ("walker-stand", "reacher-hard", "hopper-hop", "humanoid-run")}
     assert steps == {"walker-stand": 550_000, "reacher-hard": 1_550_000, "hopper-hop": 1_550_000,
                      "humanoid-run": 15_050_000}
     assert _grid_lengths("paper_fig7.json") == {env: steps[env] for env in ("walker-stand", "reacher-hard",
                                                                                "hopper-hop")}
-    assert px.task_defaults(px.Args(env_id="walker-stand", action_repeat=4)).total_timesteps == 275_000
-    assert px.task_defaults(px.Args(env_id="walker-stand", total_timesteps=60)).total_timesteps == 60
+    assert px.resolve(px.Args(env_id="walker-stand", action_repeat=4)).total_timesteps == 275_000
+    assert px.resolve(px.Args(env_id="walker-stand", total_timesteps=60)).total_timesteps == 60
 
 
 def test_the_update_step_samples_the_resolved_batch_size(monkeypatch):
     args = pixel_args(env_id="walker-stand", batch_size=None, num_critics=2)
-    resolved = px.task_defaults(args)
+    resolved = px.resolve(args)
     agent = px.VisualScaleAC((9, 32, 32), 6, resolved, torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 6, 3, resolved.n_step, 0.99, "cpu"), act_dim=6)
     sizes = []
@@ -629,7 +635,7 @@ def find_shift(shifted: torch.Tensor, image: torch.Tensor, pad: int = 4):
 def test_pixel_updates_consume_independently_shifted_minibatches(monkeypatch, augmentation):
     torch.manual_seed(0)
     args = pixel_args(augmentation=augmentation, batch_size=16)
-    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.resolve(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
     samples, encoder_inputs = [], []
     original_sample = px.FrameReplayBuffer.sample
@@ -689,7 +695,7 @@ def test_state_target_critics_are_redrawn_uniformly_for_every_update(monkeypatch
 def test_pixel_target_heads_are_redrawn_uniformly_for_every_update(monkeypatch):
     torch.manual_seed(0)
     args = pixel_args(num_critics=4, num_min_critics=2, batch_size=4, hidden_dim=8, feature_dim=4)
-    agent = px.VisualScaleAC((9, 16, 16), 2, px.task_defaults(args), torch.device("cpu"))
+    agent = px.VisualScaleAC((9, 16, 16), 2, px.resolve(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 16, 16), 2, 3, 3, 0.99, "cpu"), act_dim=2, frame_size=16)
     draws = []
     original = px.Critic.forward
@@ -784,7 +790,7 @@ def test_pixel_update_equals_a_plain_drqv2_update(monkeypatch, actor_q):
     """DrQ-v2's update (actor on the min of its twin Q) and ScaleAC's default (their mean)."""
     torch.manual_seed(0)
     args = pixel_args(num_critics=2, num_min_critics=2, actor_q=actor_q, batch_size=16, hidden_dim=32, feature_dim=8)
-    resolved = px.task_defaults(args)
+    resolved = px.resolve(args)
     ours = px.VisualScaleAC((9, 32, 32), 2, resolved, torch.device("cpu"))
     ours.std.fill_(0.6)
     with torch.no_grad():  # a target critic unlike the online one, so the update direction shows
@@ -1027,3 +1033,21 @@ def test_state_after_shrink_perturb_dormant_is_that_of_the_lerped_parameters(mon
             torch.testing.assert_close(got, want)
     load_params(agent, lerped)
     assert after == agent.dormant(data, 0.01) and before != after
+
+
+@pytest.mark.parametrize("method, env_id, replay_ratio", [
+    ("scaleac", "humanoid-run", 256), ("scaleac-no-sp", "humanoid-walk", 256), ("scaleac", "dog-run", 64),
+    ("redq", "humanoid-run", 20), ("scaleac", "Humanoid-v5", 64)])
+def test_scaleacs_replay_ratio_is_section_4_3s_for_the_task(method, env_id, replay_ratio, tmp_path, monkeypatch):
+    """Section 4.3: ScaleAC at 256 on the DMC humanoid series, 64 on the dog series (and MuJoCo); REDQ keeps 20;
+    the command line shows it as the default and config.json records it; a typed ratio wins."""
+    monkeypatch.chdir(tmp_path)
+    assert sa.resolve(sa.Args(method=method, env_id=env_id)).replay_ratio == replay_ratio
+    assert sa.parse_args(["--method", method, "--env-id", env_id]).replay_ratio == replay_ratio
+    assert sa.parse_args(["--method", method, "--env-id", env_id, "--replay-ratio", "8"]).replay_ratio == 8
+    with sa.Run(sa.Args(method=method, env_id=env_id, progress_bar=False), str(tmp_path / "run")) as run:
+        run.stop = signal.SIGINT  # leave without the final checkpoint
+    import json
+
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert {**config["flags"], **config["resolved"]}["replay_ratio"] == replay_ratio

@@ -49,7 +49,7 @@ def state_agent(module, **extra):
 
 def pixel_agent(**extra):
     torch.manual_seed(0)
-    args = px.task_defaults(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, **extra))
+    args = px.resolve(px.Args(num_critics=3, hidden_dim=32, feature_dim=16, batch_size=8, **extra))
     agent = px.VisualScaleAC((9, 32, 32), 2, args, DEVICE)
     rb = fill_pixel_buffer(px.FrameReplayBuffer(2000, (3, 32, 32), 2, 3, 3, 0.99, DEVICE), act_dim=2)
     return agent, rb, args

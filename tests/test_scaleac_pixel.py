@@ -157,7 +157,7 @@ def test_capacity_grows_instead_of_being_allocated_up_front():
 # Algorithm 2's pieces
 # ------------------------------------------------------------------------------------------
 def make_agent(**overrides):
-    args = px.task_defaults(tiny_args(**overrides))
+    args = px.resolve(tiny_args(**overrides))
     return px.VisualScaleAC((9, 84, 84), 2, args, torch.device("cpu")), args
 
 
@@ -357,7 +357,7 @@ def test_pixel_shrink_perturb_options_for_targets_and_optimizer(targets, optimiz
     torch.manual_seed(0)
     args = tiny_args(shrink_perturb_targets=targets, shrink_perturb_optimizer=optimizer, shrink_perturb_alpha=0.6,
                      num_critics=3, batch_size=8, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.resolve(args), torch.device("cpu"))
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
     update = px.make_update_step(agent, rb, args)
     for _ in range(3):
@@ -413,7 +413,7 @@ def test_adaptive_rr_fau_is_the_share_of_active_q_head_units_on_the_minibatch(mo
 
     torch.manual_seed(0)
     args = tiny_args(adaptive_rr=True, num_critics=3, batch_size=16, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.resolve(args), torch.device("cpu"))
     with torch.no_grad():
         agent.critic.fc1.bias[:, :, :5] -= 30.0  # some units off, so the share is not trivially 1/2
     rb = fill_pixel_buffer(px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, 3, 0.99, "cpu"), act_dim=2)
@@ -464,7 +464,7 @@ def test_logged_dormant_ratios_are_those_of_encoder_critic_and_actor_on_obs():
 
     torch.manual_seed(0)
     args = tiny_args(num_critics=3, hidden_dim=16, feature_dim=8)
-    agent = px.VisualScaleAC((9, 32, 32), 2, px.task_defaults(args), torch.device("cpu"))
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.resolve(args), torch.device("cpu"))
     with torch.no_grad():
         agent.encoder.convs[1].bias[:4] = -50.0
         agent.critic.fc1.bias[:, :, :5] = -50.0

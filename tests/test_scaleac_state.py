@@ -115,15 +115,15 @@ def test_shrink_perturb_fires_at_multiples_of_the_interval():
 
 def test_suite_defaults_follow_appendix_c():
     resolved = ("learning_starts", "policy_update_interval", "shrink_perturb_networks", "network_style")
-    mujoco = sa.suite_defaults(tiny_args(env_id="Hopper-v5"))
+    mujoco = sa.resolve(tiny_args(env_id="Hopper-v5"))
     assert [getattr(mujoco, name) for name in resolved] == [200, 20, "critic", "redq"]
-    assert sa.resolve_target_entropy(tiny_args(env_id="Hopper-v5"), act_dim=3) == -1.0
-    dmc = sa.suite_defaults(tiny_args(env_id="dog-run"))
+    assert sa.resolve(tiny_args(env_id="Hopper-v5"), act_dim=3).target_entropy == -1.0
+    dmc = sa.resolve(tiny_args(env_id="dog-run"))
     assert [getattr(dmc, name) for name in resolved] == [200, 1, "critic+actor", "sr-sac"]
-    assert sa.resolve_target_entropy(tiny_args(env_id="dog-run"), act_dim=38) == -19.0
+    assert sa.resolve(tiny_args(env_id="dog-run"), act_dim=38).target_entropy == -19.0
     override = tiny_args(env_id="dog-run", policy_update_interval=5, shrink_perturb_networks="critic", target_entropy=-2.5)
-    assert (sa.suite_defaults(override).policy_update_interval, sa.suite_defaults(override).shrink_perturb_networks,
-            sa.resolve_target_entropy(override, act_dim=38)) == (5, "critic", -2.5)
+    assert (sa.resolve(override).policy_update_interval, sa.resolve(override).shrink_perturb_networks,
+            sa.resolve(override, act_dim=38).target_entropy) == (5, "critic", -2.5)
 
 
 # ------------------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 algorithm part takes from below the `# Appendix:` banner, the swap of the whole appendix for the few
 lines of docs/copying.md, and the pieces a copier lifts alone."""
 import ast
+import dataclasses
 import os
 import re
 import subprocess
@@ -11,12 +12,17 @@ import pytest
 import torch
 import torch.nn as nn
 
+import json
+
+import sac_rr
 import scaleac_pixel as px
 import scaleac_state as sa
-from conftest import ROOT, read_scalars
+from conftest import ROOT, fill_pixel_buffer, fill_state_buffer, read_scalars
 
 SCRIPTS = ("sac_rr.py", "scaleac_state.py", "scaleac_pixel.py")
-MAX_ENTRY_POINTS = {"sac_rr.py": 8, "scaleac_state.py": 8, "scaleac_pixel.py": 10}
+MAX_ENTRY_POINTS = {"sac_rr.py": 7, "scaleac_state.py": 7, "scaleac_pixel.py": 7}
+MODULES = {"sac_rr.py": sac_rr, "scaleac_state.py": sa, "scaleac_pixel.py": px}
+AGENTS = {"sac_rr.py": "SAC", "scaleac_state.py": "ScaleAC", "scaleac_pixel.py": "VisualScaleAC"}
 MAX_HARNESS_LINES = {"state": 40, "pixel": 60}
 
 
@@ -65,39 +71,198 @@ def harness(kind: str) -> str:
     return next(block for block in blocks if ("class PixelEnv" in block) == (kind == "pixel"))
 
 
+def used_from_above(script: str) -> set:
+    """The top-level names of the algorithm part that the appendix names (entry_points.py's other direction)."""
+    algorithm, appendix = split_at_the_banner(script)
+    above = {node.name for node in ast.parse(algorithm).body if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    above |= {target.id for node in ast.parse(algorithm).body if isinstance(node, ast.Assign)
+              for target in node.targets if isinstance(target, ast.Name)}
+    return {node.id for node in ast.walk(ast.parse(appendix)) if isinstance(node, ast.Name) and node.id in above}
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_copying_md_lists_every_name_the_appendix_takes_from_the_algorithm(script):
+    """docs/copying.md's table says why the harness needs each name it uses from above the banner; a
+    name the appendix starts to use (or stops using) changes the table with it."""
+    with open(os.path.join(ROOT, "docs", "copying.md")) as f:
+        text = f.read()
+    section = text[text.index("## What the appendix takes from the algorithm part"):text.index("## The harness")]
+    listed = set()
+    for row in re.findall(r"^\| (.+?) \| (.+?) \|", section, re.M)[1:]:  # past the header
+        names, scripts = row
+        if scripts in ("all", script) or (scripts == "state scripts" and script != "scaleac_pixel.py") or \
+                f"`{script}`" == scripts:
+            listed |= set(re.findall(r"`(\w+)`", names))
+    assert used_from_above(script) == listed
+    assert {"Args", "train", "resolve"} <= listed and "METHODS" not in listed
+
+
+def harness(kind: str) -> str:
+    """docs/copying.md's minimal harness for the state scripts or the pixel script."""
+    with open(os.path.join(ROOT, "docs", "copying.md")) as f:
+        blocks = re.findall(r"```python\n(.*?)```", f.read(), re.S)
+    return next(block for block in blocks if ("class PixelEnv" in block) == (kind == "pixel"))
+
+
+SWAP_FLAGS = {
+    "sac_rr.py": ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100"],
+    "scaleac_state.py": ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100", "--num-critics", "3",
+                         "--shrink-perturb-interval", "110"],
+    "scaleac_pixel.py": ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--hidden-dim", "32", "--feature-dim", "16", "--shrink-perturb-interval", "40",
+                         "--action-repeat", "8", "--num-min-critics", "1"],
+}
+# the agent records the Args it trains with: what train() resolved under the copier's harness
+RECORD_AGENT_ARGS = """
+_built = {agent}.__init__
+def _record_args(self, *args, **kwargs):
+    _built(self, *args, **kwargs)
+    with open("agent_args.json", "w") as f:
+        json.dump(vars(self.args), f)
+{agent}.__init__ = _record_args
+"""
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("script, flags", [
-    ("sac_rr.py", ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100"]),
-    ("scaleac_state.py", ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100", "--num-critics", "3",
-                          "--shrink-perturb-interval", "150"]),
-    ("scaleac_pixel.py", ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--batch-size", "8",
-                          "--hidden-dim", "32", "--feature-dim", "16", "--num-critics", "3",
-                          "--shrink-perturb-interval", "40", "--action-repeat", "8"]),
-])
-def test_the_appendix_can_be_swapped_for_the_documented_harness(tmp_path, script, flags, request):
+@pytest.mark.parametrize("script, method", [(script, method) for script in SCRIPTS
+                                            for method in MODULES[script].METHODS])
+def test_the_appendix_can_be_swapped_for_the_documented_harness(tmp_path, script, method, request):
     """The script cut at its banner plus docs/copying.md's harness runs as a script to its end and
-    writes TensorBoard scalars: nothing above the banner needs more from the appendix."""
+    writes TensorBoard scalars, for every --method: nothing above the banner needs more from the
+    appendix, and the settings train() uses are those the full script resolves for the same flags
+    (sr-sac's replay ratio 128, redq's missing S&P events), with no settings call in the harness."""
     pixel = script == "scaleac_pixel.py"
     if pixel:
         request.getfixturevalue("rendering")
     block = harness("pixel" if pixel else "state")
     assert len(block.splitlines()) <= MAX_HARNESS_LINES["pixel" if pixel else "state"]
+    assert not re.search(r"resolve|method_settings|suite_defaults|task_defaults|target_entropy", block)
     algorithm, _ = split_at_the_banner(script)
     copied = tmp_path / f"copied_{script}"
-    copied.write_text(algorithm + "\n\n" + block)
-    total = 130 if pixel else 200  # cartpole: 1000 steps / repeat 8 = 125 to an episode's end
-    common = ["--total-timesteps", str(total), "--eval-interval", str(total), "--eval-episodes", "1",
-              "--dormant-interval", str(total // 2), "--log-interval", "10", "--batch-size", "32" if not pixel else "8",
-              "--run-name", "copied"]
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    result = subprocess.run([sys.executable, str(copied), *common, *flags], cwd=tmp_path, capture_output=True,
+    copied.write_text(algorithm + RECORD_AGENT_ARGS.format(agent=AGENTS[script]) + "\n\n" + block)
+    total = 130 if pixel else 120  # cartpole: 1000 steps / repeat 8 = 125 to an episode's end
+    flags = ["--method", method, "--total-timesteps", str(total), "--eval-interval", str(total), "--eval-episodes",
+             "1", "--dormant-interval", str(total // 2), "--log-interval", "10", "--batch-size",
+             "32" if not pixel else "8", "--run-name", "copied", *SWAP_FLAGS[script]]
+    # one torch thread (the minimal harness reads no --num-threads): two beside a busy core run 10x slower
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
+    result = subprocess.run([sys.executable, str(copied), *flags], cwd=tmp_path, capture_output=True,
                             text=True, timeout=600, env=env)
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"global_step={total}, eval/episodic_return=" in result.stdout
+    module = MODULES[script]
+    full = module.parse_args(flags)
+    expected = module.resolve(full) if pixel else module.resolve(full, act_dim=1)  # both tasks: |A| = 1
+    used = json.loads((tmp_path / "agent_args.json").read_text())
+    assert used == json.loads(json.dumps(vars(expected)))
+    assert used["method"] == method and used["replay_ratio"] == module.METHODS[method]["replay_ratio"]
     scalars = read_scalars(str(tmp_path / "runs" / "copied"))
     assert {"charts/episodic_return", "losses/qf_loss", "eval/episodic_return", "dormant/critic"} <= set(scalars)
-    if script != "sac_rr.py":
-        assert "charts/shrink_perturb_events" in scalars
+    assert ("charts/shrink_perturb_events" in scalars) == bool(used.get("shrink_perturb"))
+    if pixel:  # the frame axis, logged by train() at step x action repeat
+        steps = [step for step, _ in scalars["eval/episodic_return_by_frame"]]
+        assert steps == [total * used["action_repeat"]]
+
+
+# -- The agent from plain Args: the paper's method, or a clear refusal ----------------------
+@pytest.mark.parametrize("script, env_id, networks", [
+    ("scaleac_state.py", "Hopper-v5", {"qf", "qf_target"}), ("scaleac_state.py", "cartpole-swingup",
+                                                             {"qf", "qf_target", "actor"})])
+def test_a_scaleac_built_from_plain_args_is_scaleac(script, env_id, networks):
+    """ScaleAC(..., Args(env_id=...)): the method's settings resolved by the agent (Appendix C's S&P networks:
+    the critics on MuJoCo, critics and actor on DMC; the entropy target), it trains, and shrink_perturb()
+    moves exactly the networks Appendix C names to alpha theta + (1 - alpha) theta_0 (Eq. (6)-(7))."""
+    torch.manual_seed(0)
+    obs_dim, act_dim = 5, 2
+    agent = sa.ScaleAC(obs_dim, act_dim, -torch.ones(act_dim), torch.ones(act_dim), sa.Args(env_id=env_id),
+                       torch.device("cpu"))
+    assert agent.args == sa.resolve(sa.Args(env_id=env_id), act_dim)
+    assert agent.args.target_entropy == -1.0  # Hopper: MBPO's -1 (not -|A| = -2); cartpole: -|A|/2
+    rb = fill_state_buffer(sa.ReplayBuffer(300, obs_dim, act_dim, torch.device("cpu")), 300, obs_dim, act_dim)
+    for i in range(30):
+        stats = agent.update(rb, with_actor=i % 2 == 1)
+    assert all(torch.isfinite(value).all() for value in stats.values())
+    nets = {"qf": agent.qf, "qf_target": agent.qf_target, "actor": agent.actor}
+    initial = {"qf": agent.initial_params["qf"], "qf_target": agent.initial_params["qf"],
+               "actor": agent.initial_params["actor"]}
+    before = {name: [p.detach().clone() for p in net.parameters()] for name, net in nets.items()}
+    agent.shrink_perturb()
+    alpha = agent.args.shrink_perturb_alpha
+    for name, net in nets.items():
+        for p, old, theta_0 in zip(net.parameters(), before[name], initial[name]):
+            if name in networks:
+                torch.testing.assert_close(p, alpha * old + (1 - alpha) * theta_0)
+                assert not torch.equal(p, old)
+            else:
+                assert torch.equal(p, old)
+
+
+def test_a_pixel_agent_built_from_plain_args_is_visual_scaleac():
+    """VisualScaleAC(..., Args(env_id=...)): 10 heads, S&P on encoder, critic (and its target) and actor."""
+    torch.manual_seed(0)
+    agent = px.VisualScaleAC((9, 32, 32), 2, px.Args(env_id="walker-walk", feature_dim=16, hidden_dim=32),
+                             torch.device("cpu"))
+    assert agent.args.num_critics == 10 and agent.args.batch_size == 512 and agent.args.exp_name == "visual-scaleac"
+    agent.args = dataclasses.replace(agent.args, batch_size=8)
+    rb = px.FrameReplayBuffer(200, (3, 32, 32), 2, 3, agent.args.n_step, agent.args.gamma, torch.device("cpu"))
+    fill_pixel_buffer(rb, 2)
+    for i in range(4):
+        agent.update(rb, with_actor=True)
+    nets = {**agent.networks(), "critic_target": agent.critic_target}
+    before = {name: [p.detach().clone() for p in net.parameters()] for name, net in nets.items()}
+    agent.shrink_perturb()
+    for name, net in nets.items():
+        theta_0 = agent.initial_params["critic" if name == "critic_target" else name]
+        for p, old, initial in zip(net.parameters(), before[name], theta_0):
+            torch.testing.assert_close(p, 0.8 * old + 0.2 * initial)
+
+
+# -- Python callers and the command line run the same experiment ---------------------------
+PYTHON_VS_COMMAND_LINE = {
+    "sac_rr.py": dict(env_id="InvertedPendulum-v5", total_timesteps=110, learning_starts=100, batch_size=32,
+                      hidden_dim=32, eval_interval=110, eval_episodes=1, dormant_interval=55, log_interval=2),
+    "scaleac_state.py": dict(env_id="InvertedPendulum-v5", total_timesteps=110, learning_starts=100, batch_size=32,
+                             hidden_dim=32, num_critics=3, eval_interval=110, eval_episodes=1, dormant_interval=55,
+                             log_interval=2, shrink_perturb_interval=105),
+    "scaleac_pixel.py": dict(env_id="cartpole-swingup", total_timesteps=50, learning_starts=30, batch_size=8,
+                             hidden_dim=32, feature_dim=16, num_min_critics=1, action_repeat=8, eval_interval=50,
+                             eval_episodes=1, dormant_interval=25, log_interval=2, shrink_perturb_interval=45),
+}
+TIMING_TAGS = {"charts/SPS"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("script, method", [(script, method) for script in SCRIPTS
+                                            for method in MODULES[script].METHODS])
+def test_python_and_the_command_line_run_the_same_experiment(tmp_path, monkeypatch, script, method, request):
+    """train(Args(method=m, ...)) from Python and `python <script> --method m ...` with the same flags: the
+    same effective settings in config.json (the flags merged with what they resolved to) and the same
+    logged scalars, timing aside (the preset was once applied only on the command line)."""
+    if script == "scaleac_pixel.py":
+        request.getfixturevalue("rendering")
+    module, values = MODULES[script], {**PYTHON_VS_COMMAND_LINE[script], "progress_bar": False}
+    monkeypatch.chdir(tmp_path)
+    module.train(module.Args(method=method, run_name="python", **values))
+    flags = ["--method", method, "--run-name", "command-line", "--num-threads", "1"]
+    for name, value in values.items():
+        flags += [f"--{name.replace('_', '-')}"] if value is True else [f"--no-{name.replace('_', '-')}"] \
+            if value is False else [f"--{name.replace('_', '-')}", str(value)]
+    result = subprocess.run([sys.executable, os.path.join(ROOT, script), *flags], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    configs = {}
+    for name in ("python", "command-line"):
+        config = json.loads((tmp_path / "runs" / name / "config.json").read_text())
+        effective = {**config["flags"], **{k: v for k, v in config["resolved"].items() if k in config["flags"]}}
+        configs[name] = {k: v for k, v in effective.items() if k not in ("run_name", "num_threads")}
+    assert configs["python"] == configs["command-line"]
+    assert configs["python"]["method"] == configs["python"]["exp_name"] == method
+    assert configs["python"]["replay_ratio"] == module.METHODS[method]["replay_ratio"]
+    python, command_line = (read_scalars(str(tmp_path / "runs" / name)) for name in ("python", "command-line"))
+    assert set(python) == set(command_line)
+    logged = sorted((step, tag) for tag in set(python) - TIMING_TAGS for step, _ in python[tag])
+    assert len(logged) >= 50
+    for tag in set(python) - TIMING_TAGS:
+        assert python[tag] == command_line[tag], tag
 
 
 # -- The pieces a copier lifts alone: torch and their arguments, nothing of this project ------

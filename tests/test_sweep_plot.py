@@ -114,8 +114,9 @@ def test_each_run_is_named_by_its_method_and_an_earlier_run_of_it_still_counts(t
         run_dir.mkdir(parents=True)
         argv = point.argv(1)
         argv[argv.index("--exp-name"):argv.index("--method") + 2] = old_flags[point.method]
-        before = vars(module.parse_args(argv))
-        assert before["exp_name"] == "scaleac_state" and before["method"] is None
+        plain = vars(module.parse_args(argv))  # today a plain run is its method's, under the method's name
+        assert plain["exp_name"] == plain["method"] == "scaleac"
+        before = {**plain, "exp_name": "scaleac_state", "method": None}  # what config.json recorded before 2026-12-25
         (run_dir / "config.json").write_text(json.dumps({"flags": json.loads(json.dumps(before))}))
         assert sweep.recorded_mismatch(str(run_dir), point) is None
 

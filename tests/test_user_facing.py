@@ -2,6 +2,7 @@
 before a run directory exists; the ecosystem's DMC spelling accepted; a failed start leaves nothing."""
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 
@@ -45,7 +46,7 @@ def cases():
     yield "scaleac_pixel", dict(frame_stack=0), "--frame-stack"
     # None from Python where the field is not Optional (it used to be a TypeError deep inside the run)
     for name in SCRIPTS:
-        yield name, dict(replay_ratio=None), "--replay-ratio"
+        yield name, dict(gamma=None), "--gamma"
         yield name, dict(env_id=None), "--env-id"
         yield name, dict(seed=None), "--seed"
         yield name, dict(torch_deterministic=None), "--torch-deterministic"
@@ -273,11 +274,14 @@ def test_method_presets_are_the_readmes_flags_and_every_flag_still_wins(script):
 
     module = SCRIPTS[script][0]
     assert list(module.METHODS) == list(README_PRESETS[script])
-    assert typing.get_args(typing.get_type_hints(module.Args)["method"])[0].__args__ == tuple(module.METHODS)
+    assert typing.get_args(typing.get_type_hints(module.Args)["method"]) == tuple(module.METHODS)
     for method, flags in README_PRESETS[script].items():
         preset, by_hand = module.parse_args(["--method", method]), module.parse_args(shlex.split(flags))
         assert (preset.method, preset.exp_name) == (method, method)
-        assert {**vars(preset), "method": None, "exp_name": by_hand.exp_name} == vars(by_hand)
+        assert by_hand.method == module.Args().method  # the flags typed by hand run under the default method
+        assert {**vars(preset), "method": by_hand.method, "exp_name": by_hand.exp_name} == vars(by_hand)
+        python = module.resolve(module.Args(method=method))  # the same settings from Python, no parse_args
+        assert {**vars(python), "method": by_hand.method, "exp_name": by_hand.exp_name} == vars(module.resolve(by_hand))
         assert sweep.METHODS[method] == (f"{script}.py", ["--method", method])
     first = list(module.METHODS)[1]
     typed = module.parse_args(["--method", first, "--replay-ratio", "5", "--exp-name", "mine"])
@@ -298,3 +302,27 @@ def test_cleanrl_spellings_are_refused_naming_the_flag_to_use(script, typed, say
     with pytest.raises(module.FlagError, match=f"^{typed.split('=')[0].split()[0]}: not a flag here; ") as error:
         module.parse_args(["--env-id", "Hopper-v5", *typed.split()])
     assert says in str(error.value)
+
+
+@pytest.mark.parametrize("script, argv, shown", [
+    ("scaleac_state.py", ["--method", "redq"], {"--replay-ratio INT": "20", "--policy-update-interval INT": "20"}),
+    ("scaleac_state.py", ["--env-id", "humanoid-run"], {"--replay-ratio INT": "256"}),
+    ("sac_rr.py", ["--method", "sr-sac"], {"--replay-ratio INT": "128", "--reset-interval INT": "2560000"}),
+    ("scaleac_pixel.py", ["--method", "drqv2"], {"--replay-ratio FLOAT": "0.5", "--num-critics INT": "2"})])
+def test_help_shows_the_methods_defaults_in_two_groups(script, argv, shown, capsys):
+    """--method NAME --help (and --env-id's task) shows that method's values as the defaults, in two groups:
+    the paper's settings and the run's; the flags keep their names (a bool its --no- form)."""
+    module = SCRIPTS[script.removesuffix(".py")][0]
+    with pytest.raises(SystemExit) as exit_code:
+        module.parse_args([*argv, "--help"])
+    assert exit_code.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())  # the boxes' line breaks and borders aside
+    text = re.sub(r"[│╭╮╰╯─]+", " ", text)
+    text = " ".join(text.split())
+    assert "algorithm options" in text and "run options" in text
+    assert text.index("algorithm options") < text.index("--replay-ratio") < text.index("run options") < \
+        text.index("--eval-interval") < text.index("--checkpoint-interval")
+    assert script == "sac_rr.py" or "--shrink-perturb, --no-shrink-perturb" in text
+    for flag, value in shown.items():
+        after = text[text.index(flag):]
+        assert after[:after.index("(default:") + 30].split("(default: ")[1].startswith(value + ")"), flag

@@ -2,15 +2,15 @@
 # Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 2 (`# Line k` marks its lines), the
 # target and losses of Eq. (13)-(15), Shrink & Perturb (Eq. (6)-(7)) on encoder, actor and critic, random
 # shift, dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_pixel.md (Algorithm 2 line by line).
-#   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8
-#   DrQ-v2:         python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --actor-q min
-#                       --no-shrink-perturb
-#   Adaptive RR:    python scaleac_pixel.py --env-id hopper-hop --num-critics 2 --replay-ratio 0.5 --actor-q min
-#                       --no-shrink-perturb --adaptive-rr
+#   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8   (--method visual-scaleac, the default)
+#   DrQ-v2:         python scaleac_pixel.py --method drqv2 --env-id hopper-hop   (--num-critics 2 --replay-ratio 0.5
+#                       --actor-q min --no-shrink-perturb)
+#   Adaptive RR:    python scaleac_pixel.py --method adaptive-rr --env-id hopper-hop   (the same and --adaptive-rr)
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ast
 import ctypes
+import difflib
 import importlib.metadata
 import importlib.util
 import inspect
@@ -26,6 +26,7 @@ import textwrap
 import time
 import uuid
 from collections import deque
+from collections.abc import Iterable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
 from typing import Annotated, Literal, Optional, Union, get_args, get_origin, get_type_hints
@@ -156,6 +157,8 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
+    wandb_tags: Optional[str] = None
+    """more W&B tags, comma-separated, beside exp_name, the env id and rrK (W&B's WANDB_TAGS=a,b adds too)"""
     capture_video: bool = False
     """record each evaluation's first episode as `videos/{run_name}/eval_{step}.mp4` (to W&B with --track)"""
     progress_bar: bool = True
@@ -177,7 +180,10 @@ class Args:
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
-    """at the end, also save encoder, actor and critic alone to `runs/{run_name}/{exp_name}.model`"""
+    """save encoder, actor and critic alone: at the end to `runs/{run_name}/{exp_name}.model`, and at each evaluation that
+    beats the best so far (eval/episodic_return) to `runs/{run_name}/best.model`"""
+    drop_final_replay: bool = False
+    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it, --resume not"""
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
@@ -211,6 +217,8 @@ def difficulty(env_id: str) -> str:  # DrQ-v2's class of a task
 
 def method_settings(method: str, env_id: str) -> dict:
     """What the --method decides (on any task here): its METHODS entry, and its name as --exp-name."""
+    if method not in METHODS:  # from Python; the command line's tyro lists the choices
+        raise ValueError(f"method must be one of {', '.join(METHODS)} (got {method!r})")
     return {**METHODS[method], "exp_name": method}
 
 
@@ -222,7 +230,7 @@ def resolve(args: Args) -> Args:
     task = {**dict(n_step=3, batch_size=256, buffer_size=1_000_000, std_schedule_steps=STD_SCHEDULE_STEPS[level],
                    total_timesteps=TRAIN_FRAMES[level] // args.action_repeat, lr=8e-5 if humanoid else 1e-4,
                    feature_dim=100 if humanoid else 50), **DRQV2_TASK_OVERRIDES.get(args.env_id, {})}
-    settings = {**task, **method_settings(args.method, args.env_id)}
+    settings = {**task, **method_settings(args.method, args.env_id)}  # the method's win over the task's
     return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) is None})
 
 
@@ -735,7 +743,7 @@ class UpdateSchedule:
     of the first update) and switches when they differ by at most `fau_gap`."""
 
     def __init__(self, args: Args):
-        self.args = args
+        self.args = args = resolve(args)  # the method's settings, should the caller not have resolved them
         self.replay_ratio = args.adaptive_rr_low if args.adaptive_rr else args.replay_ratio
         self.credit = 0.0
         self.last_fau: Optional[float] = None
@@ -997,12 +1005,17 @@ def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if "-" not in env_id:
         return None
+    domain, task = env_id.split("-", 1)
+    return (domain, task) if (domain, task) in dmc_tasks() else None
+
+
+def dmc_tasks() -> tuple:
+    """Every DeepMind Control Suite task, as (domain, task)."""
     try:  # dm_control loads the OpenGL backend on import, so a broken one fails here
         from dm_control import suite
     except (ImportError, RuntimeError, AttributeError, OSError) as error:
         raise RenderingError(error) from None
-    domain, task = env_id.split("-", 1)
-    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
+    return suite.ALL_TASKS
 
 
 # names other codebases use for what this script names otherwise: refused with the flag to use
@@ -1012,13 +1025,25 @@ OTHER_SPELLINGS = {"--alpha": "DrQ-v2 has no temperature; the paper's alpha, Shr
                             "online (the paper's rho 0.99 is --tau 0.01)"}
 
 
+# every method of the paper by the script that runs it (the three METHODS tables): another script's is refused naming it
+SCRIPT_OF_METHOD = {**dict.fromkeys(("sac", "sac-critic-rr", "sr-sac"), "sac_rr.py"),
+                    **dict.fromkeys(("scaleac", "redq", "scaleac-no-sp", "scaleac-no-ras"), "scaleac_state.py"),
+                    **dict.fromkeys(("visual-scaleac", "drqv2", "adaptive-rr"), "scaleac_pixel.py")}
+
+
 def parse_args(argv: list) -> Args:
     """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
     defaults are the --method's on the --env-id's task (method_settings), with --resume the checkpoint's, so
     that --help shows them and a flag typed now overrides one (on resume check_resume_flags judges it)."""
-    for name in (typed.split("=", 1)[0] for typed in argv):
+    for at, typed in enumerate(argv):
+        name, _, value = typed.partition("=")
         if name in OTHER_SPELLINGS:
             raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
+        value = value or (argv[at + 1] if at + 1 < len(argv) else "")
+        if name == "--method" and SCRIPT_OF_METHOD.get(value, f"{SCRIPT}.py") != f"{SCRIPT}.py":
+            mine = [method for method, script in SCRIPT_OF_METHOD.items() if script == f"{SCRIPT}.py"]
+            raise FlagError(f"--method {value}: a method of {SCRIPT_OF_METHOD[value]} (python "
+                            f"{SCRIPT_OF_METHOD[value]} --method {value}); {SCRIPT}.py runs {', '.join(mine)}")
     typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
     if typed.resume:
         defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
@@ -1063,9 +1088,13 @@ def field_docs(cls) -> dict:
 
 
 def checkpoint_flags(checkpoint: dict) -> dict:
-    """The flags a checkpoint's run was given, as this version's Args takes them (one from before --method
-    was a setting of its own ran the default method, all its settings given)."""
-    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    """The flags a checkpoint's run was given, as this version's Args takes them, each one it left unset (None or
+    auto) as the run resolved it (the checkpoint's `settings`), so that a resume goes on as the run ran even where
+    a default has changed since. A checkpoint from before the settings were kept (2026-12-25) resolves them anew;
+    one from before --method was a setting of its own ran the default method, all of its settings given."""
+    settings = checkpoint.get("settings", {})
+    stored = {name: settings.get(name, value) if value is None or value == "auto" else value
+              for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
     return {**stored, "method": stored.get("method") or Args().method}
 
 
@@ -1101,13 +1130,27 @@ def check_flag_rules(args, rules: list) -> None:
             require(ok(value) if value is not None else optional, f"--{name.replace('_', '-')}", allowed, value)
 
 
+def wandb_installed() -> bool:
+    """wandb importable, and not a ./wandb/ folder of W&B's run files, which Python finds as a namespace package."""
+    spec = importlib.util.find_spec("wandb")
+    return spec is not None and not (spec.origin is None and spec.submodule_search_locations)
+
+
+def extra_wandb_tags(typed: Optional[str]) -> list:
+    """--wandb-tags and W&B's own WANDB_TAGS (which wandb.init(tags=...) would override), each a,b: [a, b]."""
+    tags = [tag.strip() for given in (typed, os.environ.get("WANDB_TAGS")) if given for tag in given.split(",")]
+    return list(dict.fromkeys(tag for tag in tags if tag))
+
+
 class FlagError(ValueError):
     """A bad flag value: the message names the flag and what it takes."""
 
 
-def require(ok: bool, flag: str, allowed: str, value) -> None:
+def require(ok: bool, flag: str, allowed: str, value, known: Iterable = ()) -> None:
+    """A FlagError naming the flag and what it takes, and the closest of the `known` values to the one given."""
     if not ok:
-        raise FlagError(f"{flag} must be {allowed} (got {value!r})")
+        close = difflib.get_close_matches(str(value), list(known), n=1)
+        raise FlagError(f"{flag} must be {allowed} (got {value!r})" + (f"; did you mean {close[0]}?" if close else ""))
 
 
 def validate_args(args: Args) -> Args:
@@ -1118,10 +1161,11 @@ def validate_args(args: Args) -> Args:
             "a directory name without '/'", name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
-            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
+    require(not args.track or wandb_installed(), "--track", "used with wandb installed (in this checkout: "
+            "pip install -e '.[track]'; else pip install wandb)", args.track)
     require(dmc_task(args.env_id) is not None, "--env-id", "a DeepMind Control task as domain-task, such as "
-            "hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk (pixels need DMC)", args.env_id)
+            "hopper-hop, walker-stand, reacher-hard, cheetah-run, quadruped-walk (pixels need DMC)", args.env_id,
+            known=map("-".join, dmc_tasks()))
     networks = set(args.shrink_perturb_networks.split("+"))
     require(bool(networks) and networks <= {"encoder", "critic", "actor"}, "--shrink-perturb-networks",
             "encoder, critic and/or actor joined by + (e.g. encoder+critic+actor)", args.shrink_perturb_networks)
@@ -1140,12 +1184,14 @@ def validate_args(args: Args) -> Args:
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, Ctrl-C, Slurm's time-limit warning
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 CHECKPOINT_NAME = "checkpoint.pt"
+BEST_MODEL_NAME = "best.model"  # --save-model: the agent of the best evaluation so far
 CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoints before it have no number
 
 
 class Run:
-    """One training run's harness, all of it that train() uses: `args` (the flags with every default
-    resolved), `envs` (training, evaluation), `restore`, `log`, `after_updates` and `end_step`. Made before
+    """One training run's harness, all of it that train() uses: `envs` (training, evaluation), `restore`, `log`,
+    `after_updates` and `end_step` (train() resolves its settings itself; `args` is the same resolution, for the
+    checks and the logs here). Made before
     the agent, it checks the flags (on --resume against the checkpoint's), picks the run directory, seeds,
     makes the environments and opens the logs. In its `with` block SIGTERM, SIGINT and SIGUSR2 ask the
     loop to stop; leaving the block at the run's end writes the final checkpoint."""
@@ -1155,8 +1201,13 @@ class Run:
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
         if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
-            check_resume_flags(args, self.checkpoint)
+            check_resume_flags(resolved, self.checkpoint, self.checkpoint.get("settings") or  # before they were kept:
+                               vars(resolve(Args(**checkpoint_flags(self.checkpoint)))))  # its flags resolved anew
             run_dir = os.path.dirname(self.checkpoint["path"])
+            if "buffer" not in self.checkpoint:
+                raise CheckpointError(f"--resume {run_dir}: its final checkpoint was written without the replay buffer "
+                                      f"(--drop-final-replay), so the run cannot go on; `python {SCRIPT}.py evaluate "
+                                      f"{run_dir}` still evaluates it")
             step = self.checkpoint["run"]["global_step"]
             require(resolved.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step "
                     f"({step})", resolved.total_timesteps)
@@ -1174,6 +1225,7 @@ class Run:
         self.envs = (make_env(args, args.seed), make_env(args, args.seed + EVAL_SEED_OFFSET))
         self.flags, self.args = args, resolved  # the flags as given (config.json) and the settings train() resolves
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
+        self.best_eval = self.checkpoint.get("best_eval", -math.inf) if self.checkpoint else -math.inf  # best.model's
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
         # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
         from torch.utils.tensorboard import SummaryWriter
@@ -1188,7 +1240,8 @@ class Run:
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
                        config={**vars(self.flags), **defaults_used}, name=os.path.basename(self.dir), id=self.wandb_id,
                        resume="allow" if self.checkpoint else "never", group=self.args.exp_name, save_code=True,
-                       tags=[self.args.exp_name, self.args.env_id, f"rr{self.args.replay_ratio:g}"])
+                       tags=[self.args.exp_name, self.args.env_id, f"rr{self.args.replay_ratio:g}",
+                             *extra_wandb_tags(self.args.wandb_tags)])
             wandb.define_metric("videos/*", step_metric="global_step")  # a video at the env step it shows
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
@@ -1220,14 +1273,16 @@ class Run:
     def __exit__(self, error_type, error, traceback) -> None:
         try:
             if error_type is None and not self.stop:  # the end of a run is always kept
-                self.save()
+                self.save(replay=not self.args.drop_final_replay)
                 if self.args.save_model:
                     model_path = os.path.join(self.dir, f"{self.args.exp_name}.model")
                     write_model_file(self.state["agent"], self.args, model_path)
                 minutes, seconds = divmod(int(time.time() - self.started), 60)
+                size = os.path.getsize(self.path)  # the replay is most of it: --drop-final-replay leaves it out
+                kept = "without its replay" if self.args.drop_final_replay else "replay included"
                 self.say(f"done: global_step={self.progress.global_step}, last eval/episodic_return="
-                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}",
-                         with_bar=True)
+                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}, "
+                         f"checkpoint {size / 2**20:,.1f} MiB ({kept})", with_bar=True)
             elif self.stop:
                 print(f"stopped by signal {self.stop}; resume with --resume {self.dir}", file=sys.stderr)
         finally:
@@ -1267,6 +1322,10 @@ class Run:
             if tag.endswith("_by_frame"):  # logged at its frame count, past the run's agent step
                 self.by_frame.append([tag, step, float(value)])
             self.writer.add_scalar(tag, float(value), step)
+        if self.args.save_model and float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:
+            self.best_eval = float(values["eval/episodic_return"])  # the agent as evaluated: the best so far
+            write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
+                             {"global_step": step, "eval/episodic_return": self.best_eval})
         episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
         if "charts/episodic_return" in values and episode_line_due:
             self.last_episode_line = time.time()
@@ -1313,10 +1372,12 @@ class Run:
             self.save()
         return self.stop
 
-    def save(self) -> None:
-        """The checkpoint: all a resume needs from this step, the logs flushed first; never a non-finite agent."""
+    def save(self, replay: bool = True) -> None:
+        """The checkpoint: all a resume needs from this step (less the replay buffer without `replay`: then it
+        evaluates, not resumes), the logs flushed first; never a non-finite agent."""
         step, env = self.progress.global_step, self.envs[0]
-        saved = {name: value.state_dict() for name, value in self.state.items() if hasattr(value, "state_dict")}
+        saved = {name: value.state_dict() for name, value in self.state.items()
+                 if hasattr(value, "state_dict") and (replay or name != "buffer")}
         if bad := non_finite(saved["agent"]):
             raise NonFiniteError(f"non-finite values in: {', '.join(bad)} at agent step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
@@ -1334,7 +1395,8 @@ class Run:
         self.by_frame[:] = [event for event in self.by_frame if event[1] > step]  # those a resume would purge
         save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(self.flags), **saved,
                          "rng": rng, "by_frame": self.by_frame, "run": asdict(self.progress),
-                         "wandb_id": self.wandb_id}, self.path)
+                         "wandb_id": self.wandb_id, "best_eval": self.best_eval,
+                         "settings": vars(self.args)}, self.path)
         self.last_save = step
         self.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
@@ -1386,14 +1448,17 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
 
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int], ran: dict) -> None:
     """`config.json`: every flag, the defaults resolved from them, and where the run started (torch, the commit,
-    `ran`: the machine, the replay capacity); each resume adds the flags it changed (old, new) and its own."""
+    `ran`: the machine, the replay capacity); each resume adds the settings it changed (old, new, as resolved)
+    and its own."""
     path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
               "commit": git_commit(), **ran, "resumes": []}
     if resumed_at is not None and os.path.exists(path):
         with open(path) as f:
             before = json.load(f)
-        changed = {k: [before["flags"].get(k), v] for k, v in vars(args).items() if before["flags"].get(k) != v}
+        was, now = ({**flags, **{k: v for k, v in settings.items() if k in flags}}  # a flag as it resolved
+                    for flags, settings in ((before["flags"], before["resolved"]), (vars(args), resolved)))
+        changed = {k: [was.get(k), v] for k, v in now.items() if was.get(k) != v}
         config["resumes"] = before["resumes"] + [{"global_step": resumed_at, "changed": changed,
                                                   "torch": config["torch"], "commit": config["commit"], **ran}]
         config.update({k: before[k] for k in ("torch", "commit", *ran) if k in before and k != "replay_capacity"})
@@ -1421,9 +1486,9 @@ def git_commit() -> Optional[str]:
 
 
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
-RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
+RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "wandb_tags",
+                   "num_threads", "checkpoint_interval", "resume", "save_model", "drop_final_replay", "capture_video",
+                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
 RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 
@@ -1495,14 +1560,13 @@ def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> d
     return {**state, "path": path}
 
 
-def check_resume_flags(args: Args, checkpoint: dict) -> None:
-    """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
-    (a flag newer than the checkpoint takes this run's value). Run refuses a run shorter than the checkpoint's
-    once its length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
-    stored, given = vars(resolve(Args(**checkpoint_flags(checkpoint)))), checkpoint["args"]  # as resolved: None
-    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"  # and the method's value are the same
-              for k, v in sorted(vars(resolve(args)).items()) if k not in RESUMABLE_FLAGS and k in given
-              and v != stored[k]]
+def check_resume_flags(settings: Args, checkpoint: dict, stored: dict) -> None:
+    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`), naming each
+    flag, unless it may change on resume (a flag newer than the checkpoint takes this run's value): a flag left
+    None and the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
+    length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
+    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})" for k, v in sorted(vars(settings).items())
+              if k not in RESUMABLE_FLAGS and k in checkpoint["args"] and k in stored and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")
@@ -1598,12 +1662,13 @@ def write_video(frames: list, path: str, fps: float) -> None:
     ImageSequenceClip(frames, fps=fps).write_videofile(path, logger=None)
 
 
-def write_model_file(agent, args: Args, path: str) -> None:
-    """The final encoder, actor and critic alone (no buffer, no optimizer), with the run's Args (every default
-    resolved), its commit and versions: small, for `evaluate` (below), a video or your own code."""
+def write_model_file(agent, args: Args, path: str, evaluation: Optional[dict] = None) -> None:
+    """The encoder, actor and critic alone (no buffer, no optimizer), with the run's Args (every default resolved),
+    its commit and versions, and for best.model the `evaluation` that chose it (its step and return): small, for
+    `evaluate` (below), a video or your own code."""
     obs_shape = (agent.encoder.convs[0].in_channels, FRAME_SIZE, FRAME_SIZE)
     save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args), "commit": git_commit(),
-                     "torch": str(torch.__version__), **machine(agent.device), "obs_shape": list(obs_shape),
+                     "evaluation": evaluation, "torch": str(torch.__version__), **machine(agent.device), "obs_shape": list(obs_shape),
                      "act_dim": agent.actor.fc_mu.out_features,
                      **{name: module.state_dict() for name, module in agent.networks().items()}}, path)
 

@@ -2,15 +2,16 @@
 # Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 1 (`# Line k` marks its lines),
 # REDQ's target and losses (Eq. (9)-(11)), Shrink & Perturb (Eq. (6)-(7)), random amplitude scaling (Eq. (8)),
 # dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_state.md (Algorithm 1 line by line).
-#   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64
-#   REDQ:             python scaleac_state.py --env-id Hopper-v5 --replay-ratio 20 --policy-update-interval 20
-#                         --no-shrink-perturb --no-amplitude-scaling
-#   ScaleAC w/o S&P:  python scaleac_state.py --env-id dog-run --no-shrink-perturb
-#   ScaleAC w/o RAS:  python scaleac_state.py --env-id dog-run --no-amplitude-scaling
+#   ScaleAC:          python scaleac_state.py --env-id Humanoid-v5 --replay-ratio 64   (--method scaleac, the default)
+#   REDQ:             python scaleac_state.py --method redq --env-id Hopper-v5   (--replay-ratio 20
+#                         --policy-update-interval 20 --no-shrink-perturb --no-amplitude-scaling)
+#   ScaleAC w/o S&P:  python scaleac_state.py --method scaleac-no-sp --env-id dog-run   (--no-shrink-perturb)
+#   ScaleAC w/o RAS:  python scaleac_state.py --method scaleac-no-ras --env-id dog-run   (--no-amplitude-scaling)
 # The algorithm reads top to bottom; what the paper does not describe (environment wrappers, input
 # checks, checkpoints, speed plumbing) follows the banner at the end of the file.
 import ast
 import ctypes
+import difflib
 import importlib.metadata
 import importlib.util
 import inspect
@@ -25,6 +26,7 @@ import sys
 import textwrap
 import time
 import uuid
+from collections.abc import Iterable
 from contextlib import suppress
 from dataclasses import asdict, dataclass, field, fields, make_dataclass, replace
 from typing import Annotated, Literal, Optional, Union, get_args, get_origin, get_type_hints
@@ -136,6 +138,8 @@ class Args:
     """the Weights & Biases project"""
     wandb_entity: Optional[str] = None
     """the Weights & Biases entity (team)"""
+    wandb_tags: Optional[str] = None
+    """more W&B tags, comma-separated, beside exp_name, the env id and rrK (W&B's WANDB_TAGS=a,b adds too)"""
     capture_video: bool = False
     """record each evaluation's first episode as `videos/{run_name}/eval_{step}.mp4` (to W&B with --track)"""
     progress_bar: bool = True
@@ -157,7 +161,10 @@ class Args:
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
-    """at the end, also save the actor and critics alone to `runs/{run_name}/{exp_name}.model`"""
+    """save the actor and critics alone: at the end to `runs/{run_name}/{exp_name}.model`, and at each evaluation that
+    beats the best so far (eval/episodic_return) to `runs/{run_name}/best.model`"""
+    drop_final_replay: bool = False
+    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it, --resume not"""
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
@@ -184,10 +191,11 @@ DMC_DOMAIN_SETTINGS = {"humanoid": {method: dict(replay_ratio=256) for method in
                                     ("scaleac", "scaleac-no-sp", "scaleac-no-ras")}}
 # REDQ's target entropies (from MBPO) for the MuJoCo tasks it tuned; -|A| elsewhere; SR-SAC's -|A|/2 on DMC
 MBPO_TARGET_ENTROPY = {"Hopper": -1.0, "HalfCheetah": -3.0, "Walker2d": -3.0, "Ant": -4.0, "Humanoid": -2.0}
-# run lengths in env steps, by MuJoCo task or DMC domain: REDQ's code (mbpo_epoches, epochs of 1,000 steps) for
-# the MuJoCo tasks it ran, Appendix D's 0.2 million for the DMC walker series; else MUJOCO_ or DMC_TIMESTEPS
-RUN_LENGTHS = {"Hopper": 125_000, "HalfCheetah": 400_000, "Walker2d": 300_000, "Ant": 300_000, "Humanoid": 300_000,
-               "walker": 200_000}
+# run lengths in env steps: by MuJoCo task, REDQ's code (mbpo_epoches, epochs of 1,000 steps) for those it ran;
+# by DMC domain, Appendix D's "0.2 million environment steps" for the walker series
+MUJOCO_RUN_LENGTHS = {"Hopper": 125_000, "HalfCheetah": 400_000, "Walker2d": 300_000, "Ant": 300_000,
+                      "Humanoid": 300_000}
+DMC_RUN_LENGTHS = {"walker": 200_000}
 MUJOCO_TIMESTEPS = 300_000  # our choice for a MuJoCo task REDQ did not run: its length for the harder ones
 DMC_TIMESTEPS = 1_000_000  # SR-SAC's code (max_steps), which the paper ran DMC on (Appendix B)
 
@@ -202,6 +210,8 @@ def is_dmc(env_id: str) -> bool:  # once the input checks passed, an id is a Gym
 
 def method_settings(method: str, env_id: str) -> dict:
     """What the --method decides on this task: its METHODS entry, its DMC domain's, and its name as --exp-name."""
+    if method not in METHODS:  # from Python; the command line's tyro lists the choices
+        raise ValueError(f"method must be one of {', '.join(METHODS)} (got {method!r})")
     domain = env_id.split("-")[0] if is_dmc(env_id) else None
     return {**METHODS[method], **DMC_DOMAIN_SETTINGS.get(domain, {}).get(method, {}), "exp_name": method}
 
@@ -212,14 +222,15 @@ def resolve(args: Args, act_dim: Optional[int] = None) -> Args:
     Appendix B); the entropy target needs |A| (`act_dim`, known once the env is made). train() and the agent
     call it, so the command line, a Python caller and any harness run the same experiment for the same Args."""
     dmc = is_dmc(args.env_id)
-    task = args.env_id.split("-")[0] if dmc else args.env_id.split("-v")[0]  # a DMC domain, a MuJoCo task's name
-    suite = dict(total_timesteps=RUN_LENGTHS.get(task, DMC_TIMESTEPS if dmc else MUJOCO_TIMESTEPS),
+    domain, task = args.env_id.split("-")[0], args.env_id.split("-v")[0]  # dog-run: dog; Hopper-v5: Hopper
+    length = DMC_RUN_LENGTHS.get(domain, DMC_TIMESTEPS) if dmc else MUJOCO_RUN_LENGTHS.get(task, MUJOCO_TIMESTEPS)
+    suite = dict(total_timesteps=length,
                  learning_starts=10_000 if dmc else 5000, policy_update_interval=1 if dmc else 20,
                  shrink_perturb_networks="critic+actor" if dmc else "critic",  # Appendix C
                  network_style="sr-sac" if dmc else "redq")
     if act_dim is not None:
         suite["target_entropy"] = -act_dim / 2.0 if dmc else MBPO_TARGET_ENTROPY.get(task, -float(act_dim))
-    settings = {**suite, **method_settings(args.method, args.env_id)}
+    settings = {**suite, **method_settings(args.method, args.env_id)}  # the method's win over the suite's
     return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) in (None, "auto")})
 
 
@@ -760,18 +771,25 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
 
 
 # -- Input checks: one line naming the flag, before any environment or network is built --------
+def dmc_tasks() -> tuple:
+    """Every DeepMind Control Suite task, as (domain, task)."""
+    from dm_control import suite
+    return suite.ALL_TASKS
+
+
 def dmc_task(env_id: str) -> Optional[tuple]:
     """(domain, task) when env_id names a DeepMind Control Suite task, else None."""
     if env_id in gym.registry or "-" not in env_id:
         return None
-    from dm_control import suite
     domain, task = env_id.split("-", 1)
-    return (domain, task) if (domain, task) in suite.ALL_TASKS else None
+    return (domain, task) if (domain, task) in dmc_tasks() else None
 
 
 def check_env_id(env_id: str) -> None:
-    require(env_id in gym.registry or dmc_task(env_id) is not None, "--env-id", "a Gymnasium MuJoCo id such as "
-            "Hopper-v5 or Humanoid-v5, or a DeepMind Control task as domain-task such as walker-walk", env_id)
+    if env_id in gym.registry or dmc_task(env_id) is not None:
+        return
+    require(False, "--env-id", "a Gymnasium MuJoCo id such as Hopper-v5 or Humanoid-v5, or a DeepMind Control task "
+            "as domain-task such as walker-walk", env_id, known=[*gym.registry, *map("-".join, dmc_tasks())])
 
 
 # CleanRL's names for what this script names as the paper does: refused with the flag to use
@@ -782,13 +800,25 @@ OTHER_SPELLINGS = {"--alpha": "the SAC temperature is --init-temperature (fixed 
                             "online (CleanRL's --tau 0.005 is --rho 0.995)"}
 
 
+# every method of the paper by the script that runs it (the three METHODS tables): another script's is refused naming it
+SCRIPT_OF_METHOD = {**dict.fromkeys(("sac", "sac-critic-rr", "sr-sac"), "sac_rr.py"),
+                    **dict.fromkeys(("scaleac", "redq", "scaleac-no-sp", "scaleac-no-ras"), "scaleac_state.py"),
+                    **dict.fromkeys(("visual-scaleac", "drqv2", "adaptive-rr"), "scaleac_pixel.py")}
+
+
 def parse_args(argv: list) -> Args:
     """tyro reads the flags (its message names one it cannot read; ours, another codebase's spelling). The
     defaults are the --method's on the --env-id's task (method_settings), with --resume the checkpoint's, so
     that --help shows them and a flag typed now overrides one (on resume check_resume_flags judges it)."""
-    for name in (typed.split("=", 1)[0] for typed in argv):
+    for at, typed in enumerate(argv):
+        name, _, value = typed.partition("=")
         if name in OTHER_SPELLINGS:
             raise FlagError(f"{name}: not a flag here; {OTHER_SPELLINGS[name]}")
+        value = value or (argv[at + 1] if at + 1 < len(argv) else "")
+        if name == "--method" and SCRIPT_OF_METHOD.get(value, f"{SCRIPT}.py") != f"{SCRIPT}.py":
+            mine = [method for method, script in SCRIPT_OF_METHOD.items() if script == f"{SCRIPT}.py"]
+            raise FlagError(f"--method {value}: a method of {SCRIPT_OF_METHOD[value]} (python "
+                            f"{SCRIPT_OF_METHOD[value]} --method {value}); {SCRIPT}.py runs {', '.join(mine)}")
     typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
     if typed.resume:
         defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
@@ -833,9 +863,13 @@ def field_docs(cls) -> dict:
 
 
 def checkpoint_flags(checkpoint: dict) -> dict:
-    """The flags a checkpoint's run was given, as this version's Args takes them (one from before --method
-    was a setting of its own ran the default method, all its settings given)."""
-    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    """The flags a checkpoint's run was given, as this version's Args takes them, each one it left unset (None or
+    auto) as the run resolved it (the checkpoint's `settings`), so that a resume goes on as the run ran even where
+    a default has changed since. A checkpoint from before the settings were kept (2026-12-25) resolves them anew;
+    one from before --method was a setting of its own ran the default method, all of its settings given."""
+    settings = checkpoint.get("settings", {})
+    stored = {name: settings.get(name, value) if value is None or value == "auto" else value
+              for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
     return {**stored, "method": stored.get("method") or Args().method}
 
 
@@ -870,13 +904,27 @@ def check_flag_rules(args, rules: list) -> None:
             require(ok(value) if value is not None else optional, f"--{name.replace('_', '-')}", allowed, value)
 
 
+def wandb_installed() -> bool:
+    """wandb importable, and not a ./wandb/ folder of W&B's run files, which Python finds as a namespace package."""
+    spec = importlib.util.find_spec("wandb")
+    return spec is not None and not (spec.origin is None and spec.submodule_search_locations)
+
+
+def extra_wandb_tags(typed: Optional[str]) -> list:
+    """--wandb-tags and W&B's own WANDB_TAGS (which wandb.init(tags=...) would override), each a,b: [a, b]."""
+    tags = [tag.strip() for given in (typed, os.environ.get("WANDB_TAGS")) if given for tag in given.split(",")]
+    return list(dict.fromkeys(tag for tag in tags if tag))
+
+
 class FlagError(ValueError):
     """A bad flag value: the message names the flag and what it takes."""
 
 
-def require(ok: bool, flag: str, allowed: str, value) -> None:
+def require(ok: bool, flag: str, allowed: str, value, known: Iterable = ()) -> None:
+    """A FlagError naming the flag and what it takes, and the closest of the `known` values to the one given."""
     if not ok:
-        raise FlagError(f"{flag} must be {allowed} (got {value!r})")
+        close = difflib.get_close_matches(str(value), list(known), n=1)
+        raise FlagError(f"{flag} must be {allowed} (got {value!r})" + (f"; did you mean {close[0]}?" if close else ""))
 
 
 def validate_args(args: Args) -> Args:
@@ -887,8 +935,8 @@ def validate_args(args: Args) -> Args:
             "a directory name without '/'", name)
     require(not args.cudagraphs or (args.cuda and torch.cuda.is_available()), "--cudagraphs",
             "used with a CUDA device (--cuda and torch.cuda.is_available())", args.cudagraphs)
-    require(not args.track or importlib.util.find_spec("wandb") is not None, "--track",
-            "used with wandb installed (pip install 'scaleac-clean[track]')", args.track)
+    require(not args.track or wandb_installed(), "--track", "used with wandb installed (in this checkout: "
+            "pip install -e '.[track]'; else pip install wandb)", args.track)
     require(1 <= args.num_min_critics <= args.num_critics, "--num-min-critics",
             f"an integer in [1, --num-critics = {args.num_critics}]", args.num_min_critics)
     require(args.ras_low <= args.ras_high, "--ras-low", f"<= --ras-high = {args.ras_high}", args.ras_low)
@@ -907,12 +955,14 @@ def validate_args(args: Args) -> Args:
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR2)  # pre-emption, Ctrl-C, Slurm's time-limit warning
 PRINT_INTERVAL_S = 5.0  # without a progress bar: at most one episode line every this many seconds
 CHECKPOINT_NAME = "checkpoint.pt"
+BEST_MODEL_NAME = "best.model"  # --save-model: the agent of the best evaluation so far
 CHECKPOINT_FORMAT = 2  # the state_dict() layout (docs/changelog.md); checkpoints before it have no number
 
 
 class Run:
-    """One training run's harness, all of it that train() uses: `args` (the flags with every default
-    resolved), `envs` (training, evaluation), `restore`, `log`, `after_updates` and `end_step`. Made before
+    """One training run's harness, all of it that train() uses: `envs` (training, evaluation), `restore`, `log`,
+    `after_updates` and `end_step` (train() resolves its settings itself; `args` is the same resolution, for the
+    checks and the logs here). Made before
     the agent, it checks the flags (on --resume against the checkpoint's), picks the run directory, seeds,
     makes the environments and opens the logs. In its `with` block SIGTERM, SIGINT and SIGUSR2 ask the
     loop to stop; leaving the block at the run's end writes the final checkpoint."""
@@ -922,8 +972,11 @@ class Run:
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
         if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
-            check_resume_flags(args, self.checkpoint)
             run_dir = os.path.dirname(self.checkpoint["path"])
+            if "buffer" not in self.checkpoint:
+                raise CheckpointError(f"--resume {run_dir}: its final checkpoint was written without the replay buffer "
+                                      f"(--drop-final-replay), so the run cannot go on; `python {SCRIPT}.py evaluate "
+                                      f"{run_dir}` still evaluates it")
             step = self.checkpoint["run"]["global_step"]
             require(resolved.total_timesteps >= step, "--total-timesteps", f"at least the checkpoint's global_step "
                     f"({step})", resolved.total_timesteps)
@@ -941,8 +994,13 @@ class Run:
         self.envs = (make_env(args.env_id, args.seed, max_episode_steps=args.max_episode_steps),
                      make_env(args.env_id, args.seed + EVAL_SEED_OFFSET, args.capture_video, args.max_episode_steps))
         # the settings train() resolves (for the logs, the checks, the bar), and the flags as given (config.json)
-        self.flags, self.args = args, resolve(args, act_dim=self.envs[0].action_space.shape[0])
+        act_dim = self.envs[0].action_space.shape[0]
+        self.flags, self.args = args, resolve(args, act_dim)
+        if self.checkpoint:  # the settings its run used (before they were kept: its flags resolved as today's)
+            check_resume_flags(self.args, self.checkpoint, self.checkpoint.get("settings") or
+                               vars(resolve(Args(**checkpoint_flags(self.checkpoint)), act_dim)))
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
+        self.best_eval = self.checkpoint.get("best_eval", -math.inf) if self.checkpoint else -math.inf  # best.model's
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
         # the logs: TensorBoard (W&B with --track), config.json, and a bar on a terminal or else console lines
         from torch.utils.tensorboard import SummaryWriter
@@ -957,7 +1015,8 @@ class Run:
             wandb.init(project=self.args.wandb_project_name, entity=self.args.wandb_entity, sync_tensorboard=True,
                        config={**vars(self.flags), **defaults_used}, name=os.path.basename(self.dir), id=self.wandb_id,
                        resume="allow" if self.checkpoint else "never", group=self.args.exp_name, save_code=True,
-                       tags=[self.args.exp_name, self.args.env_id, f"rr{self.args.replay_ratio:g}"])
+                       tags=[self.args.exp_name, self.args.env_id, f"rr{self.args.replay_ratio:g}",
+                             *extra_wandb_tags(self.args.wandb_tags)])
             wandb.define_metric("videos/*", step_metric="global_step")  # a video at the env step it shows
         # on resume TensorBoard drops what the killed run logged after the checkpoint's step
         self.writer = SummaryWriter(self.dir, purge_step=None if self.last_save is None else self.last_save + 1)
@@ -984,14 +1043,16 @@ class Run:
     def __exit__(self, error_type, error, traceback) -> None:
         try:
             if error_type is None and not self.stop:  # the end of a run is always kept
-                self.save()
+                self.save(replay=not self.args.drop_final_replay)
                 if self.args.save_model:
                     model_path = os.path.join(self.dir, f"{self.args.exp_name}.model")
                     write_model_file(self.state["agent"], self.args, model_path)
                 minutes, seconds = divmod(int(time.time() - self.started), 60)
+                size = os.path.getsize(self.path)  # the replay is most of it: --drop-final-replay leaves it out
+                kept = "without its replay" if self.args.drop_final_replay else "replay included"
                 self.say(f"done: global_step={self.progress.global_step}, last eval/episodic_return="
-                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}",
-                         with_bar=True)
+                         f"{self.progress.last_eval:.1f}, wall time {minutes // 60}:{minutes % 60:02d}:{seconds:02d}, "
+                         f"checkpoint {size / 2**20:,.1f} MiB ({kept})", with_bar=True)
             elif self.stop:
                 print(f"stopped by signal {self.stop}; resume with --resume {self.dir}", file=sys.stderr)
         finally:
@@ -1029,6 +1090,10 @@ class Run:
         and evaluations; --capture-video's frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
         for tag, value in values.items():
             self.writer.add_scalar(tag, float(value), step)
+        if self.args.save_model and float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:
+            self.best_eval = float(values["eval/episodic_return"])  # the agent as evaluated: the best so far
+            write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
+                             {"global_step": step, "eval/episodic_return": self.best_eval})
         episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
         if "charts/episodic_return" in values and episode_line_due:
             self.last_episode_line = time.time()
@@ -1071,10 +1136,12 @@ class Run:
             self.save()
         return self.stop
 
-    def save(self) -> None:
-        """The checkpoint: all a resume needs from this step, the logs flushed first; never a non-finite agent."""
+    def save(self, replay: bool = True) -> None:
+        """The checkpoint: all a resume needs from this step (less the replay buffer without `replay`: then it
+        evaluates, not resumes), the logs flushed first; never a non-finite agent."""
         step, env = self.progress.global_step, self.envs[0]
-        saved = {name: value.state_dict() for name, value in self.state.items() if hasattr(value, "state_dict")}
+        saved = {name: value.state_dict() for name, value in self.state.items()
+                 if hasattr(value, "state_dict") and (replay or name != "buffer")}
         if bad := non_finite(saved["agent"]):
             raise NonFiniteError(f"non-finite values in: {', '.join(bad)} at env step {step}; "
                                  f"the last good checkpoint {self.path} is kept")
@@ -1090,7 +1157,8 @@ class Run:
                                for v in env.unwrapped._env.task.random.get_state()]
         self.writer.flush()
         save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(self.flags), **saved,
-                         "rng": rng, "run": asdict(self.progress), "wandb_id": self.wandb_id}, self.path)
+                         "rng": rng, "run": asdict(self.progress), "wandb_id": self.wandb_id,
+                         "best_eval": self.best_eval, "settings": vars(self.args)}, self.path)
         self.last_save = step
         self.say(f"global_step={step}, checkpoint written: {self.path}", with_bar=True)
 
@@ -1142,14 +1210,17 @@ def seed_everything(seed: int, torch_deterministic: bool) -> None:
 
 def write_config(run_dir: str, args: Args, resolved: dict, resumed_at: Optional[int], ran: dict) -> None:
     """`config.json`: every flag, the defaults resolved from them, and where the run started (torch, the commit,
-    `ran`: the machine, the replay capacity); each resume adds the flags it changed (old, new) and its own."""
+    `ran`: the machine, the replay capacity); each resume adds the settings it changed (old, new, as resolved)
+    and its own."""
     path = os.path.join(run_dir, "config.json")
     config = {"script": SCRIPT, "flags": vars(args), "resolved": resolved, "torch": torch.__version__,
               "commit": git_commit(), **ran, "resumes": []}
     if resumed_at is not None and os.path.exists(path):
         with open(path) as f:
             before = json.load(f)
-        changed = {k: [before["flags"].get(k), v] for k, v in vars(args).items() if before["flags"].get(k) != v}
+        was, now = ({**flags, **{k: v for k, v in settings.items() if k in flags}}  # a flag as it resolved
+                    for flags, settings in ((before["flags"], before["resolved"]), (vars(args), resolved)))
+        changed = {k: [was.get(k), v] for k, v in now.items() if was.get(k) != v}
         config["resumes"] = before["resumes"] + [{"global_step": resumed_at, "changed": changed,
                                                   "torch": config["torch"], "commit": config["commit"], **ran}]
         config.update({k: before[k] for k in ("torch", "commit", *ran) if k in before and k != "replay_capacity"})
@@ -1177,9 +1248,9 @@ def git_commit() -> Optional[str]:
 
 
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
-RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "num_threads",
-                   "checkpoint_interval", "resume", "save_model", "capture_video", "cuda", "compile", "cudagraphs",
-                   "run_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
+RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "wandb_tags",
+                   "num_threads", "checkpoint_interval", "resume", "save_model", "drop_final_replay", "capture_video",
+                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
 RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 
@@ -1251,14 +1322,13 @@ def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> d
     return {**state, "path": path}
 
 
-def check_resume_flags(args: Args, checkpoint: dict) -> None:
-    """Refuses a flag that differs from the checkpoint's, naming each, unless it may change on resume
-    (a flag newer than the checkpoint takes this run's value). Run refuses a run shorter than the checkpoint's
-    once its length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
-    stored, given = vars(resolve(Args(**checkpoint_flags(checkpoint)))), checkpoint["args"]  # as resolved: None
-    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})"  # and the method's value are the same
-              for k, v in sorted(vars(resolve(args)).items()) if k not in RESUMABLE_FLAGS and k in given
-              and v != stored[k]]
+def check_resume_flags(settings: Args, checkpoint: dict, stored: dict) -> None:
+    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`), naming each
+    flag, unless it may change on resume (a flag newer than the checkpoint takes this run's value): a flag left
+    None and the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
+    length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
+    differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})" for k, v in sorted(vars(settings).items())
+              if k not in RESUMABLE_FLAGS and k in checkpoint["args"] and k in stored and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")
@@ -1327,12 +1397,13 @@ def write_video(frames: list, path: str, fps: float) -> None:
     ImageSequenceClip(frames, fps=fps).write_videofile(path, logger=None)
 
 
-def write_model_file(agent, args: Args, path: str) -> None:
-    """The final actor and critics alone (no buffer, no optimizer), with the run's Args (every default resolved),
-    its commit and versions: small, for `evaluate` (below), a video or your own code (docs/checkpoints.md)."""
+def write_model_file(agent, args: Args, path: str, evaluation: Optional[dict] = None) -> None:
+    """The actor and critics alone (no buffer, no optimizer), with the run's Args (every default resolved), its
+    commit and versions, and for best.model the `evaluation` that chose it (its step and return): small, for
+    `evaluate` (below), a video or your own code (docs/checkpoints.md)."""
     obs_dim, act_dim = agent.actor.fc1.in_features, agent.actor.fc_mean.out_features
     save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args), "commit": git_commit(),
-                     "torch": str(torch.__version__), **machine(agent.actor.fc1.weight.device), "obs_dim": obs_dim,
+                     "evaluation": evaluation, "torch": str(torch.__version__), **machine(agent.actor.fc1.weight.device), "obs_dim": obs_dim,
                      "act_dim": act_dim, "hidden_dim": args.hidden_dim, "num_critics": agent.qf.num_critics,
                      "env_id": args.env_id, "network_style": agent.actor.style,
                      "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)

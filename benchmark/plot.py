@@ -15,7 +15,9 @@
 Each run is a directory with `run.json` (written by benchmark/sweep.py: method, env, replay ratio,
 seed, variant, commit, machine), `config.json` (written by the script: every flag and the suite
 defaults it resolved; `--label actor_q` tells curves apart by one of them) and either `scalars.csv`
-or TensorBoard event files (read with tbparse). Runs are grouped by env id and a label (method, and
+or TensorBoard event files (read with tbparse). A run started by hand has no `run.json`: its
+`config.json` says what it is, else its CleanRL run name `{env_id}__{exp_name}__{seed}__{time}`
+(a run of another codebase that logs `charts/episodic_return`), else `--method` / `--env-id`. Runs are grouped by env id and a label (method, and
 replay ratio or variant where these vary). A curve is the mean over seeds. Its band is, by default,
 the seeds' range with each seed drawn as a thin line (with 2-5 seeds a bootstrap "95% interval" of
 the mean is about that range and would promise a coverage it does not have); `--band ci95`, the
@@ -32,6 +34,7 @@ import json
 import os
 import sys
 from collections import defaultdict
+from typing import Optional
 
 import numpy as np
 
@@ -42,15 +45,43 @@ CONFIDENCE = 0.95
 # ---------------------------------------------------------------------------------------------
 # Reading runs
 # ---------------------------------------------------------------------------------------------
+UNKNOWN_RATIO = float("nan")  # one object, so that a set of unknown ratios has one member
+RUN_MARKERS = ("run.json", "config.json", "events.out.tfevents.*")  # a sweep's run, a script's, any TensorBoard run
+
+
 def find_runs(paths: list) -> list:
-    """Every run directory (one holding run.json) under the given paths."""
+    """Every run directory under the given paths: one holding run.json (benchmark/sweep.py's), config.json
+    (a script's, started by hand) or TensorBoard event files (any codebase that logs CleanRL's tags). W&B's
+    own copies of the event files (a wandb/ folder) are not runs of their own."""
     found = set()
     for path in paths:
-        if os.path.exists(os.path.join(path, "run.json")):
-            found.add(os.path.abspath(path))
-        for info in glob.glob(os.path.join(path, "**", "run.json"), recursive=True):
-            found.add(os.path.dirname(os.path.abspath(info)))
+        for marker in RUN_MARKERS:
+            for hit in glob.glob(os.path.join(path, "**", marker), recursive=True):
+                run_dir = os.path.dirname(os.path.abspath(hit))
+                if "wandb" not in run_dir.split(os.sep):
+                    found.add(run_dir)
     return sorted(found)
+
+
+def run_info(run_dir: str, config: dict, given: dict) -> dict:
+    """What a sweep's run.json says of a run (method, env id, replay ratio, seed), for one started by hand:
+    from its config.json (its exp_name, one per algorithm), else from CleanRL's run directory name
+    {env_id}__{exp_name}__{seed}__{unix time}, else from plot.py's --method / --env-id (`given`)."""
+    settings = {**config.get("flags", {}), **config.get("resolved", {})}
+    parts = os.path.basename(run_dir).split("__")
+    named = dict(zip(("env_id", "method", "seed"), parts)) if len(parts) >= 3 else {}
+    method = settings.get("exp_name") or settings.get("method") or named.get("method") or given.get("method")
+    env_id = settings.get("env_id") or named.get("env_id") or given.get("env_id")
+    if not (method and env_id):
+        missing = " and ".join(flag for flag, value in (("--method", method), ("--env-id", env_id)) if not value)
+        raise ValueError(f"{run_dir}: no run.json, config.json or CleanRL run name says its "
+                         f"{missing.replace('--', '').replace('-', ' ')}: give {missing}")
+    seed = str(settings.get("seed", named.get("seed", "0")))
+    ratio = settings.get("replay_ratio", given.get("replay_ratio"))
+    return {"method": method, "env_id": env_id, "seed": int(seed) if seed.isdigit() else 0, "variant": "",
+            "replay_ratio": float(ratio) if ratio is not None else UNKNOWN_RATIO,
+            "commit": config.get("commit") or "unknown", "machine": config.get("device") or "unknown",
+            "command": "started by hand (no run.json)"}
 
 
 def read_scalars(run_dir: str) -> dict:
@@ -71,15 +102,19 @@ def read_scalars(run_dir: str) -> dict:
     return out
 
 
-def load_runs(paths: list) -> list:
+def load_runs(paths: list, given: Optional[dict] = None) -> list:
+    """The runs under `paths`: a sweep's finished runs, and runs started by hand (run_info says what they are)."""
     runs = []
     for run_dir in find_runs(paths):
-        with open(os.path.join(run_dir, "run.json")) as f:
-            info = json.load(f)
-        if not info.get("finished", True):
-            continue
         config_path = os.path.join(run_dir, "config.json")  # written by the scripts: every flag, resolved
         config = json.load(open(config_path)) if os.path.exists(config_path) else {}
+        if os.path.exists(os.path.join(run_dir, "run.json")):
+            with open(os.path.join(run_dir, "run.json")) as f:
+                info = json.load(f)
+            if not info.get("finished", True):
+                continue
+        else:
+            info = run_info(run_dir, config, given or {})
         runs.append({**info, "dir": run_dir, "config": config, "scalars": read_scalars(run_dir)})
     # curves and table columns in a stable order: by task, method, replay ratio, variant, seed
     return sorted(runs, key=lambda r: (r["env_id"], r["method"], r["replay_ratio"], r.get("variant", ""), r["seed"]))
@@ -126,7 +161,8 @@ def label_of(run: dict, by: str) -> str:
     if by == "method":
         return run["method"]
     if by == "replay_ratio":
-        return f"{run['method']} RR {run['replay_ratio']:g}"
+        ratio = run["replay_ratio"]
+        return f"{run['method']} RR {ratio:g}" if ratio == ratio else run["method"]  # NaN: a run that does not say
     if by == "variant":
         return f"{run['method']} {run.get('variant') or 'default'}"
     if by not in FIXED_LABELS:  # a flag of the runs' config.json
@@ -423,6 +459,9 @@ def main(argv=None) -> int:
     parser.add_argument("--label", help="what tells the curves apart: method, replay_ratio, variant, all, or a flag "
                                         "of the runs' config.json, e.g. actor_q (default: whatever varies)")
     parser.add_argument("--methods", nargs="+", help="only these methods")
+    parser.add_argument("--method", help="the method of runs that do not say (no run.json, config.json or CleanRL "
+                                         "run name {env_id}__{exp_name}__{seed}__{time})")
+    parser.add_argument("--env-id", help="the env id of runs that do not say (as --method)")
     parser.add_argument("--aggregate", choices=["none", "iqm"], default="none",
                         help="iqm: pool the tasks (rliable's stratified bootstrap)")
     parser.add_argument("--last", type=int, default=1, help="final value: mean of each run's last K logged points")
@@ -433,7 +472,10 @@ def main(argv=None) -> int:
     parser.add_argument("--max-step", type=int, help="draw and tabulate env steps up to this one only")
     parser.add_argument("--out", required=True, help="output path without extension (.png, .pdf, .json are written)")
     args = parser.parse_args(argv)
-    runs = load_runs(args.paths)
+    try:
+        runs = load_runs(args.paths, {"method": args.method, "env_id": args.env_id})
+    except ValueError as error:
+        sys.exit(f"error: {error}")
     spec, grid_meta = {}, None
     if args.grid:
         try:
@@ -447,7 +489,8 @@ def main(argv=None) -> int:
     if args.methods:
         runs = [r for r in runs if r["method"] in args.methods]
     if not runs:
-        sys.exit(f"error: no finished runs (a run.json beside scalars.csv or event files) under {', '.join(args.paths)}")
+        sys.exit(f"error: no finished runs (a sweep's run.json, a script's config.json or TensorBoard event files) "
+                 f"under {', '.join(args.paths)}")
     if args.label and args.label not in FIXED_LABELS and all(setting(r, args.label) is None for r in runs):
         sys.exit(f"error: --label must be one of {', '.join(FIXED_LABELS)} or a flag in the runs' config.json "
                  f"(got {args.label!r}, which no run's config.json has)")

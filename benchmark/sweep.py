@@ -43,6 +43,7 @@ job resumes the run from that step.
 """
 import argparse
 import contextlib
+import glob
 import json
 import os
 import platform
@@ -106,15 +107,25 @@ class Point:
     def script(self) -> str:
         return METHODS[self.method][0]
 
-    def argv(self, threads: int) -> list:
+    @property
+    def wandb_tags(self) -> list:
+        """A variant's W&B tags: its label (alpha0.5), or for the run without one every paper grid's default
+        variant it stands for (alpha0.8, T_R2000, z0.8-1.2), so that each sweep's tag filter finds it."""
+        if self.variant:
+            return [self.variant]
+        return sorted(set(default_variant_labels(self)) | {self.default_variant} - {""})
+
+    def argv(self, threads: int, tags: bool = True) -> list:
         """The script's flags: the method's name as --exp-name (what openrlbenchmark and W&B group runs
-        by), the method's flags, the grid point's, the grid's, then the variant's."""
+        by), the method's flags, the grid point's, the grid's, then the variant's, and its W&B tags."""
         ratio = f"{self.replay_ratio:g}"
         if self.script != "scaleac_pixel.py":
             ratio = str(int(self.replay_ratio))
         argv = ["--exp-name", self.method, *METHODS[self.method][1], "--env-id", self.env_id, "--replay-ratio", ratio,
                 "--seed", str(self.seed), *self.flags, *self.variant_flags, "--run-name", self.name,
                 "--no-progress-bar"]
+        if tags and self.wandb_tags:  # tags name a run, they change nothing it computes
+            argv += ["--wandb-tags", ",".join(self.wandb_tags)]
         if threads:
             argv += ["--num-threads", str(threads)]
         return argv
@@ -156,12 +167,45 @@ def expand_grid(grid: dict) -> list:
     if fractional and any(METHODS[m][0] != "scaleac_pixel.py" for m in grid["methods"]):
         raise ValueError(f"--replay-ratios: {fractional} is not a whole number, which only scaleac_pixel.py takes")
     variants = grid.get("variants") or {"": []}
-    env_flags = grid.get("env_flags") or {}  # per task, e.g. its length: {"Hopper-v5": "--total-timesteps 125000"}
+    env_flags = {dmc_spelling(env): flags for env, flags in (grid.get("env_flags") or {}).items()}  # per task,
+    # e.g. its length: {"Hopper-v5": "--total-timesteps 125000"}
     points = [Point(method, env_id, float(ratio), int(seed), label, split(v),
                     split(grid.get("flags")) + split(env_flags.get(env_id)) + split(grid.get("extra_flags")))
-              for method in grid["methods"] for env_id in grid["env_ids"] for ratio in grid["replay_ratios"]
+              for method in grid["methods"] for env_id in map(dmc_spelling, grid["env_ids"])
+              for ratio in grid["replay_ratios"]
               for label, v in variants.items() for seed in grid["seeds"]]
     return [without_default_variant(point) for point in points]
+
+
+PAPER_GRIDS = os.path.join(ROOT, "benchmark", "sweeps", "paper_*.json")
+DEFAULT_VARIANTS = {}  # a paper grid with variants -> {run name: its default variant's label} (filled once each)
+
+
+def default_variant_labels(point: "Point") -> list:
+    """The labels of every paper grid's variant that changes nothing for the run of this point's name
+    (Appendix F's alpha0.8, T_R2000 and z0.8-1.2 are one run, shared by the three sweeps and Figure 2)."""
+    grids = []
+    for path in sorted(glob.glob(PAPER_GRIDS)):
+        with open(path) as f:
+            grid = json.load(f)
+        if grid.get("variants") and point.method in grid["methods"] and point.env_id in grid["env_ids"] and \
+                point.replay_ratio in map(float, grid["replay_ratios"]):  # only these grids can hold it
+            grids.append(path)
+    for path in grids:
+        if path not in DEFAULT_VARIANTS:
+            with open(path) as f:
+                DEFAULT_VARIANTS[path] = {}
+                for other in expand_grid(json.load(f)):
+                    if other.default_variant:
+                        DEFAULT_VARIANTS[path][other.name] = other.default_variant
+    return sorted({DEFAULT_VARIANTS[path][point.name] for path in grids if point.name in DEFAULT_VARIANTS[path]})
+
+
+def dmc_spelling(env_id: str) -> str:
+    """Shimmy's and CleanRL's name of a DMC task, dm_control/cheetah-run-v0, as the scripts name it: cheetah-run."""
+    if env_id.startswith("dm_control/") and env_id.endswith("-v0"):
+        return env_id.removeprefix("dm_control/").removesuffix("-v0")
+    return env_id
 
 
 def without_default_variant(point: Point) -> Point:
@@ -177,13 +221,14 @@ def without_default_variant(point: Point) -> Point:
 
 CONFIGURATIONS = {}  # configuration()'s answers by script and flags: every seed of a point parses the same
 # how a run is run or named, not what it computes (a run made before --exp-name named the method is the same run)
-RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume", "exp_name", "method")  # method: its flags are compared
+RUN_ONLY_FLAGS = ("num_threads", "progress_bar", "resume", "exp_name", "method", "wandb_tags")  # method: its
+# flags are compared; wandb_tags: a run's W&B labels, which a later grid may add to
 
 
 def configuration(point: Point) -> dict:
     """Every flag of the point as its script parses them (its Args, less how the run is run), as JSON
     values: what config.json's `flags` record."""
-    key = (point.script, tuple(replace(point, seed=0, default_variant="").argv(0)))
+    key = (point.script, tuple(replace(point, seed=0, default_variant="").argv(0, tags=False)))
     if key not in CONFIGURATIONS:
         module = load_script(point.script)
         try:
@@ -266,7 +311,7 @@ RESOLVED = {}  # resolved_run's answers by script and flags: every seed of a poi
 def resolved_run(point: Point) -> dict:
     """What a point's flags mean, as its script resolves them: env steps that update, the replay
     ratio (Adaptive RR: its higher one, an upper bound), the actor's update interval."""
-    key = (point.script, tuple(replace(point, seed=0).argv(0)))
+    key = (point.script, tuple(replace(point, seed=0).argv(0, tags=False)))
     if key not in RESOLVED:
         RESOLVED[key] = resolve(point)
     return RESOLVED[key]
@@ -276,7 +321,7 @@ def resolve(point: Point) -> dict:
     os.environ.setdefault("MUJOCO_GL", "disable")  # dm_control names its tasks without a GL context
     module = load_script(point.script)
     try:
-        args = module.parse_args(point.argv(0))
+        args = module.parse_args(point.argv(0, tags=False))
     except SystemExit:  # tyro printed its message about the flag above
         raise ValueError(f"{point.name}: {point.script} refused these flags (its message is above)") from None
     try:  # the script's own checks (env id, ranges, flags together), less those of the machine it runs on
@@ -284,10 +329,11 @@ def resolve(point: Point) -> dict:
     except module.FlagError as error:
         raise ValueError(f"{point.name}: {error}") from None
     if point.script == "scaleac_pixel.py":
-        ratio = args.adaptive_rr_high if args.adaptive_rr else args.replay_ratio
-        return {"learning_steps": resolved.total_timesteps - args.learning_starts, "replay_ratio": ratio,
+        ratio = resolved.adaptive_rr_high if resolved.adaptive_rr else resolved.replay_ratio
+        return {"learning_steps": resolved.total_timesteps - resolved.learning_starts, "replay_ratio": ratio,
                 "policy_update_interval": 1, "batch_size": resolved.batch_size}
-    return {"learning_steps": resolved.total_timesteps - resolved.learning_starts, "replay_ratio": args.replay_ratio,
+    return {"learning_steps": resolved.total_timesteps - resolved.learning_starts,
+            "replay_ratio": resolved.replay_ratio,
             "policy_update_interval": resolved.policy_update_interval, "batch_size": resolved.batch_size}
 
 
@@ -338,6 +384,16 @@ def approximated(rates: dict, point: Point, run: dict) -> set:
     if run["policy_update_interval"] not in intervals:
         notes.add(f"{point.method}: the actor every {run['policy_update_interval']} updates, priced at the rate of "
                   f"the actor every {' or '.join(map(str, intervals))} (no row at its interval)")
+    obs_dim = OBS_DIM.get(point.env_id, OBS_DIM.get(point.env_id.split("-")[0]))
+    rows = [r for r in rows if r.get("policy_update_interval") == run["policy_update_interval"]] or rows  # as priced
+    sizes = sorted({r["obs_dim"] for r in rows if "obs_dim" in r})
+    if point.script != "scaleac_pixel.py" and len(sizes) > 1 and obs_dim not in sizes:
+        below, above = [s for s in sizes if s < obs_dim], [s for s in sizes if s > obs_dim]
+        between = " and ".join(next(r["row"] for r in rows if r["obs_dim"] == size) for size in
+                               ([below[-1]] if below else []) + ([above[0]] if above else []))
+        how = "interpolated" if below and above else "extrapolated"
+        notes.add(f"{point.env_id} (observation size {obs_dim}): no row measured on it; its rate {how} by observation "
+                  f"size from the {between} rows")
     batches = {r.get("batch_size", MEASURED_BATCH_SIZE) for r in rows}
     if run["batch_size"] not in batches:
         notes.add(f"{point.method} on {point.env_id}: batch {run['batch_size']}, priced at the rate of batch "
@@ -713,11 +769,11 @@ def parse_args(argv=None):
     for key in ("methods", "env_ids", "replay_ratios", "seeds"):
         if getattr(args, key) is None:
             continue
+        values = [dmc_spelling(v) for v in getattr(args, key)] if key == "env_ids" else getattr(args, key)
         if grid.get("parts") and key != "seeds":  # the parts give their own: the command line selects among them
-            grid.setdefault("select", {})[key] = [float(v) for v in getattr(args, key)] if key == "replay_ratios" \
-                else getattr(args, key)
+            grid.setdefault("select", {})[key] = [float(v) for v in values] if key == "replay_ratios" else values
         else:
-            grid[key] = getattr(args, key)
+            grid[key] = values
             for part in grid.get("parts") or []:
                 part.pop(key, None)
     if args.flags is not None:

@@ -1,6 +1,7 @@
 """Checkpoint and resume, non-finite guards, safe loading: all three scripts."""
 import errno
 import importlib.metadata
+import dataclasses
 import json
 import os
 import platform
@@ -491,6 +492,81 @@ def test_evaluate_runs_a_model_file_or_a_checkpoint_as_the_run_evaluated_it(name
                             text=True, timeout=300)
     assert result.returncode == 1
     assert result.stderr.strip() == f"error: PATH {model!r}: written by {name}.py, not {other}.py (give it to {name}.py)"
+
+
+@pytest.mark.parametrize("name", ["sac_rr", "scaleac_state", "scaleac_pixel"])
+def test_the_best_and_the_last_model_and_a_final_checkpoint_without_its_replay(name, tmp_path, monkeypatch, capsys,
+                                                                               rendering):
+    """--save-model keeps the last model and best.model, the agent of the evaluation with the best
+    eval/episodic_return (the first of equals), which evaluate runs to that evaluation's returns; the last
+    line gives the checkpoint's size; --drop-final-replay leaves a checkpoint that evaluate reads and --resume
+    refuses, naming the flag."""
+    module = {"sac_rr": sac_rr, "scaleac_state": sa, "scaleac_pixel": px}[name]
+    monkeypatch.chdir(tmp_path)
+    if module is px:
+        args = pixel_args(total_timesteps=60, eval_interval=20, eval_episodes=2, save_model=True, exp_name="saved",
+                          drop_final_replay=True)
+    else:
+        values = dict(env_id="Hopper-v5", total_timesteps=230, learning_starts=200, batch_size=16, hidden_dim=16,
+                      replay_ratio=2, eval_interval=46, eval_episodes=2, dormant_interval=0, progress_bar=False,
+                      max_episode_steps=30, save_model=True, exp_name="saved", drop_final_replay=True)
+        args = sac_rr.Args(**values) if module is sac_rr else sa.Args(**values, num_critics=3)
+    out = trained(module, args, run_dir=str(tmp_path / "run"))
+    evaluations = read_scalars(out["run_dir"])["eval/episodic_return"]
+    best_step, best_return = evaluations[int(np.argmax([value for _, value in evaluations]))]
+    assert len(evaluations) >= 3 and len({value for _, value in evaluations}) > 1  # there is a best to choose
+    best = torch.load(os.path.join(out["run_dir"], "best.model"), weights_only=True)
+    assert best["evaluation"]["global_step"] == best_step
+    assert best["evaluation"]["eval/episodic_return"] == pytest.approx(best_return, rel=1e-6)
+    seed = str(args.seed + module.EVAL_SEED_OFFSET + best_step)  # the episodes of the evaluation that chose it
+    for path, expected in [("best.model", best_return), ("saved.model", evaluations[-1][1]), ("", evaluations[-1][1])]:
+        if path == "":
+            seed = str(args.seed + module.EVAL_SEED_OFFSET + args.total_timesteps)  # the checkpoint: the last agent
+        result = subprocess.run([sys.executable, os.path.join(ROOT, f"{name}.py"), "evaluate",
+                                 os.path.join(out["run_dir"], path), "--episodes", "2", "--seed", seed],
+                                capture_output=True, text=True, timeout=600)
+        assert result.returncode == 0, result.stderr
+        assert json.loads(result.stdout.splitlines()[0])["mean_return"] == pytest.approx(expected, rel=1e-6), path
+    last_line = capsys.readouterr().out.strip().splitlines()[-1]
+    size = os.path.getsize(out["checkpoint_path"]) / 2**20
+    assert last_line.startswith("done: ") and f"checkpoint {size:,.1f} MiB (without its replay)" in last_line
+    assert "buffer" not in torch.load(out["checkpoint_path"], weights_only=True)
+    with pytest.raises(module.CheckpointError, match="without the replay buffer \\(--drop-final-replay\\).*evaluate"):
+        module.train(dataclasses.replace(args, resume=out["run_dir"], total_timesteps=args.total_timesteps + 10))
+
+
+def test_resume_goes_on_with_the_settings_the_run_used(tmp_path, monkeypatch):
+    """A checkpoint keeps the settings its run resolved: --resume goes on with them (a Python run's None flags
+    included, so the command line keeps --no-shrink-perturb), even where a default changed since, and a Python
+    resume whose flags now resolve otherwise is refused naming the flag. A checkpoint from before (method None,
+    exp_name scaleac_state, no settings) resumes from the command line and from Python."""
+    monkeypatch.chdir(tmp_path)
+    values = dict(env_id="Hopper-v5", total_timesteps=230, learning_starts=200, batch_size=16, hidden_dim=16,
+                  num_critics=3, eval_interval=0, dormant_interval=0, progress_bar=False, max_episode_steps=30)
+    out = trained(sa, sa.Args(method="redq", **values), run_dir=str(tmp_path / "redq"))
+    state = torch.load(out["checkpoint_path"], weights_only=True)
+    assert state["args"]["replay_ratio"] is None and state["settings"]["replay_ratio"] == 20
+    assert sa.resolve(sa.resolve(sa.Args(method="redq", **values))) == sa.resolve(sa.Args(method="redq", **values))
+    state["settings"]["replay_ratio"] = 7  # as if REDQ's default had been 7 when this run started
+    torch.save(state, out["checkpoint_path"])
+    resumed = sa.parse_args(["--resume", out["run_dir"], "--total-timesteps", "240"])
+    assert (resumed.replay_ratio, resumed.shrink_perturb, resumed.method) == (7, False, "redq")
+    with pytest.raises(sa.CheckpointError, match=r"--replay-ratio 20 \(checkpoint: 7\)"):
+        sa.train(sa.Args(method="redq", **{**values, "total_timesteps": 240}, resume=out["run_dir"]))
+    assert sa.train(resumed) == 0
+    assert torch.load(out["checkpoint_path"], weights_only=True)["settings"]["replay_ratio"] == 7
+
+    out = trained(sa, sa.Args(**values, replay_ratio=2), run_dir=str(tmp_path / "old"))
+    state = torch.load(out["checkpoint_path"], weights_only=True)
+    del state["settings"]  # a checkpoint written before 2026-12-25: every method setting given, no method
+    state["args"].update(method=None, exp_name="scaleac_state", shrink_perturb=True, amplitude_scaling=True)
+    torch.save(state, out["checkpoint_path"])
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "scaleac_state.py"), "--resume", out["run_dir"],
+                             "--total-timesteps", "240", "--num-threads", "1"], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert sa.train(sa.Args(**{**values, "total_timesteps": 250}, replay_ratio=2, resume=out["run_dir"])) == 0
+    assert torch.load(out["checkpoint_path"], weights_only=True)["run"]["global_step"] == 250
 
 
 def test_checkpoint_size_per_transition(tmp_path):

@@ -409,3 +409,34 @@ def test_the_mechanism_demo_measures_what_it_says_and_learn_md_quotes_its_output
     with open(os.path.join(ROOT, "docs", "learn.md")) as f:
         learn = f.read()
     assert len(rows) == 12 and all(row.split("|", 2)[2] in learn for row in rows)
+
+
+def test_the_readmes_rlops_command_filters_on_what_the_scripts_log():
+    """README's openrlbenchmark command for Figure 2: its W&B project is the scripts' default, its config keys
+    (ceik, cen) are Args fields, each filtered exp_name is what the Figure 2 grid's runs record (the method's
+    name), its env ids are the grid's, and its metric is a tag the scripts log."""
+    import dataclasses
+    import shlex
+
+    import sac_rr
+    import scaleac_state as sa
+
+    sys.path.insert(0, os.path.join(ROOT, "benchmark"))
+    import sweep
+
+    with open(os.path.join(ROOT, "README.md")) as f:
+        readme = f.read()
+    block = readme.split("<!-- rlops-figure-2 -->\n```bash\n", 1)[1].split("```", 1)[0]
+    words = shlex.split(block.replace("\\\n", " "))
+    query = dict(pair.split("=", 1) for pair in words[words.index("--filters") + 1].lstrip("?").split("&"))
+    names = [word.split("?")[0] for word in words[words.index("--filters") + 2:words.index("--env-ids")]]
+    env_ids = words[words.index("--env-ids") + 1:next(i for i, w in enumerate(words) if w.startswith("--no-"))]
+    with open(os.path.join(ROOT, "benchmark", "sweeps", "paper_fig2.json")) as f:
+        points = sweep.expand_grid(json.load(f))
+    recorded = {sweep.load_script(p.script).resolve(sweep.load_script(p.script).parse_args(p.argv(0))).exp_name
+                for p in points if p.seed == 1}
+    assert query["wpn"] == sac_rr.Args().wandb_project_name == sa.Args().wandb_project_name
+    assert {query["ceik"], query["cen"]} <= {f.name for f in dataclasses.fields(sa.Args)}
+    assert set(names) == recorded and env_ids == list(dict.fromkeys(p.env_id for p in points))
+    assert all(f'"{query["metric"]}"' in open(os.path.join(ROOT, script)).read()
+               for script in ("sac_rr.py", "scaleac_state.py"))

@@ -3,6 +3,7 @@ algorithm part takes from below the `# Appendix:` banner, the swap of the whole 
 lines of docs/copying.md, and the pieces a copier lifts alone."""
 import ast
 import dataclasses
+import json
 import os
 import re
 import subprocess
@@ -11,8 +12,6 @@ import sys
 import pytest
 import torch
 import torch.nn as nn
-
-import json
 
 import sac_rr
 import scaleac_pixel as px
@@ -97,18 +96,11 @@ def test_copying_md_lists_every_name_the_appendix_takes_from_the_algorithm(scrip
     assert {"Args", "train", "resolve"} <= listed and "METHODS" not in listed
 
 
-def harness(kind: str) -> str:
-    """docs/copying.md's minimal harness for the state scripts or the pixel script."""
-    with open(os.path.join(ROOT, "docs", "copying.md")) as f:
-        blocks = re.findall(r"```python\n(.*?)```", f.read(), re.S)
-    return next(block for block in blocks if ("class PixelEnv" in block) == (kind == "pixel"))
-
-
 SWAP_FLAGS = {
     "sac_rr.py": ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100"],
     "scaleac_state.py": ["--env-id", "InvertedPendulum-v5", "--learning-starts", "100", "--num-critics", "3",
                          "--shrink-perturb-interval", "110"],
-    "scaleac_pixel.py": ["--env-id", "cartpole-swingup", "--learning-starts", "30", "--hidden-dim", "32", "--feature-dim", "16", "--shrink-perturb-interval", "40",
+    "scaleac_pixel.py": ["--env-id", "cartpole-swingup", "--learning-starts", "110", "--hidden-dim", "32", "--feature-dim", "16", "--shrink-perturb-interval", "40",
                          "--action-repeat", "8", "--num-min-critics", "1"],
 }
 # the agent records the Args it trains with: what train() resolved under the copier's harness
@@ -172,11 +164,15 @@ def test_a_scaleac_built_from_plain_args_is_scaleac(script, env_id, networks):
     the critics on MuJoCo, critics and actor on DMC; the entropy target), it trains, and shrink_perturb()
     moves exactly the networks Appendix C names to alpha theta + (1 - alpha) theta_0 (Eq. (6)-(7))."""
     torch.manual_seed(0)
-    obs_dim, act_dim = 5, 2
+    obs_dim, act_dim = 5, 3
     agent = sa.ScaleAC(obs_dim, act_dim, -torch.ones(act_dim), torch.ones(act_dim), sa.Args(env_id=env_id),
                        torch.device("cpu"))
-    assert agent.args == sa.resolve(sa.Args(env_id=env_id), act_dim)
-    assert agent.args.target_entropy == -1.0  # Hopper: MBPO's -1 (not -|A| = -2); cartpole: -|A|/2
+    settings = vars(agent.args)
+    assert (settings["replay_ratio"], settings["shrink_perturb"], settings["amplitude_scaling"]) == (64, True, True)
+    assert settings["shrink_perturb_networks"] == ("critic+actor" if env_id.startswith("cartpole") else "critic")
+    assert settings["target_entropy"] == (-1.5 if env_id.startswith("cartpole") else -1.0)  # -|A|/2; MBPO's Hopper
+    assert all(value is not None and value != "auto" for name, value in settings.items()
+               if name not in ("run_name", "resume", "max_episode_steps", "wandb_entity", "wandb_tags"))
     rb = fill_state_buffer(sa.ReplayBuffer(300, obs_dim, act_dim, torch.device("cpu")), 300, obs_dim, act_dim)
     for i in range(30):
         stats = agent.update(rb, with_actor=i % 2 == 1)

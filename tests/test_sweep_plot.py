@@ -2,6 +2,7 @@
 import json
 import os
 import pickle
+import re
 import shlex
 import signal
 import shutil
@@ -337,6 +338,44 @@ def test_curves_are_told_apart_by_a_resolved_flag_of_config_json(tmp_path, capsy
     assert meta["runs_without_config"] == 1
     with pytest.raises(SystemExit, match="--label must be one of .* 'actor-q'"):
         plot.main([str(tmp_path), "--label", "actor-q", "--out", str(out)])
+
+
+@pytest.mark.slow
+def test_runs_started_by_hand_plot_without_run_json(tmp_path, monkeypatch, capsys):
+    """Two runs of a script started by hand (config.json and event files, no sweep's run.json) make a figure,
+    the method and env from config.json; so does a run whose only log is a TensorBoard file with CleanRL's
+    charts/episodic_return (another codebase's), the method and env from CleanRL's run name or the flags."""
+    import scaleac_state as sa
+    from torch.utils.tensorboard import SummaryWriter
+
+    monkeypatch.chdir(tmp_path)
+    for seed in (1, 2):
+        sa.train(sa.Args(env_id="InvertedPendulum-v5", total_timesteps=120, learning_starts=100, batch_size=16,
+                         hidden_dim=16, num_critics=2, replay_ratio=2, eval_interval=60, eval_episodes=1,
+                         dormant_interval=0, progress_bar=False, seed=seed))
+    assert not list((tmp_path / "runs").glob("*/run.json"))
+    out = tmp_path / "by_hand"
+    assert plot.main([str(tmp_path / "runs"), "--out", str(out), "--table-steps", "120"]) == 0
+    assert (tmp_path / "by_hand.png").stat().st_size > 0
+    row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| InvertedPendulum-v5 | 120"))
+    assert "(n=2)" in row
+    assert json.loads((tmp_path / "by_hand.json").read_text())["seeds"] == [1, 2]
+
+    other = tmp_path / "other" / "HalfCheetah-v4__sac_continuous_action__3__1700000000"
+    with SummaryWriter(str(other)) as writer:
+        for step, value in [(1000, -1.0), (2000, 5.0), (3000, 9.0)]:
+            writer.add_scalar("charts/episodic_return", value, step)
+    assert plot.main([str(tmp_path / "other"), "--metric", "charts/episodic_return", "--out",
+                      str(tmp_path / "other_fig"), "--table-steps", "3000"]) == 0
+    text = capsys.readouterr().out
+    assert "sac_continuous_action" in text and "| HalfCheetah-v4 | 3000 | 9" in text
+    unnamed = tmp_path / "unnamed" / "my_run"
+    with SummaryWriter(str(unnamed)) as writer:
+        writer.add_scalar("charts/episodic_return", 1.0, 1000)
+    with pytest.raises(SystemExit, match="give --method and --env-id"):
+        plot.main([str(tmp_path / "unnamed"), "--metric", "charts/episodic_return", "--out", str(tmp_path / "u")])
+    assert plot.main([str(tmp_path / "unnamed"), "--metric", "charts/episodic_return", "--method", "mine",
+                      "--env-id", "Hopper-v5", "--out", str(tmp_path / "u")]) == 0
 
 
 def test_published_reference_curves_are_drawn_beside_the_runs(tmp_path, capsys):
@@ -702,6 +741,15 @@ def test_the_cost_says_which_rates_are_approximations():
                                  "seeds": [1]})
     assert sweep.grid_cost([walker])["approximations"] == [
         "drqv2 on walker-stand: batch 512, priced at the rate of batch 256 (no row at its batch size)"]
+    # Figure 2's Ant-v5 and Walker2d-v5 have no rows of their own: priced between the measured sizes, said so
+    ant, = sweep.expand_grid({"methods": ["scaleac"], "env_ids": ["Ant-v5"], "replay_ratios": [64], "seeds": [1],
+                              "flags": "--total-timesteps 300000"})
+    assert sweep.grid_cost([ant])["approximations"] == [
+        "Ant-v5 (observation size 105): no row measured on it; its rate interpolated by observation size from the "
+        "scaleac_state Hopper (11, 3) T_theta=20 and scaleac_state dog (223, 38) T_theta=20 rows"]
+    hopper, = sweep.expand_grid({"methods": ["scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [64],
+                                 "seeds": [1]})
+    assert sweep.grid_cost([hopper])["approximations"] == []  # a measured task: no note
 
 
 def test_run_json_keeps_the_gpu_peak_memory_a_run_logged(tmp_path):
@@ -851,3 +899,38 @@ def test_the_cost_with_runs_per_gpu_says_what_it_leaves_to_measure():
     last = result.stdout.splitlines()[-1]
     assert last.startswith("with --runs-per-gpu 2: 2 jobs of up to 2 runs instead of 3;")
     assert "benchmark/runs_per_gpu.py measures s" in last and "2 times a run's host and GPU memory" in last
+
+
+def test_sweep_accepts_both_spellings_of_a_dmc_task(tmp_path):
+    """dm_control/cheetah-run-v0 (Shimmy's, CleanRL's) is cheetah-run, as the scripts take it: one run name."""
+    for spelling in ("dm_control/cheetah-run-v0", "cheetah-run"):
+        point, = sweep.expand_grid({"methods": ["sac"], "env_ids": [spelling], "replay_ratios": [1], "seeds": [1],
+                                    "env_flags": {spelling: "--total-timesteps 20000"}})
+        assert point.env_id == "cheetah-run" and point.name == "sac__cheetah-run__rr1__s1"
+        assert "--total-timesteps" in point.flags
+    result = run_sweep("--methods", "sac", "--env-ids", "dm_control/cheetah-run-v0", "--replay-ratios", "1", "--seeds",
+                       "1", "--flags=--total-timesteps 20000", "--dry-run", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    assert "--env-id cheetah-run" in result.stdout and "sac__cheetah-run__rr1__s1" in result.stdout
+
+
+def test_appendix_f_variants_are_told_apart_by_wandb_tags_and_the_shared_run_stands_for_each_sweep(tmp_path):
+    """Each Appendix F variant is tagged with its grid's label (alpha0.5, T_R500, z0.5-1.5); the run they share
+    without a variant (alpha0.8 = T_R2000 = z0.8-1.2) is tagged with every sweep's label it stands for, however
+    it is launched (Figure 2 runs it too); the dry run shows them; tags are not part of a run's configuration."""
+    result = run_sweep("--grid", os.path.join(ROOT, "benchmark", "sweeps", "paper_appF_alpha.json"), "--env-ids",
+                       "Hopper-v5", "--seeds", "1", "--dry-run", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    commands = dict(zip(re.findall(r"^# (\S+)", result.stdout, re.M), re.findall(r"^\(cd .*\)$", result.stdout, re.M)))
+    assert "--wandb-tags alpha0.5" in commands["scaleac__Hopper-v5__rr64__s1__alpha0.5"]
+    assert "--wandb-tags T_R2000,alpha0.8,z0.8-1.2" in commands["scaleac__Hopper-v5__rr64__s1"]
+    for grid, label in (("paper_appF_reset_interval.json", "T_R500"), ("paper_appF_amplitude.json", "z0.5-1.5")):
+        with open(os.path.join(ROOT, "benchmark", "sweeps", grid)) as f:
+            points = sweep.expand_grid(json.load(f))
+        assert any(p.wandb_tags == [label] for p in points)
+        shared = next(p for p in points if p.name == "scaleac__Hopper-v5__rr64__s1")
+        assert shared.wandb_tags == ["T_R2000", "alpha0.8", "z0.8-1.2"]
+    with open(os.path.join(ROOT, "benchmark", "sweeps", "paper_fig2.json")) as f:
+        fig2 = next(p for p in sweep.expand_grid(json.load(f)) if p.name == "scaleac__Hopper-v5__rr64__s1")
+    assert fig2.wandb_tags == ["T_R2000", "alpha0.8", "z0.8-1.2"]
+    assert "wandb_tags" not in sweep.configuration(fig2)

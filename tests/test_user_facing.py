@@ -1,6 +1,7 @@
 """What a new user meets first (issue 13): every bad input refused in one line naming the flag,
 before a run directory exists; the ecosystem's DMC spelling accepted; a failed start leaves nothing."""
 import importlib.util
+import json
 import os
 import re
 import subprocess
@@ -75,8 +76,106 @@ def test_track_without_wandb_names_the_extra(script, monkeypatch):
     module, make_args = SCRIPTS[script]
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
-    with pytest.raises(ValueError, match=r"^--track .*scaleac-clean\[track\]"):
+    with pytest.raises(ValueError, match=r"^--track .*pip install -e '\.\[track\]'"):
         module.validate_args(make_args(track=True))
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_track_with_a_wandb_folder_but_no_wandb_is_refused_in_one_line(script, tmp_path, monkeypatch):
+    """W&B leaves a ./wandb/ folder of run files, which Python finds as a namespace package named wandb: with
+    wandb absent, --track is refused naming the install command (not an AttributeError at wandb.init); a
+    stand-in for an installed wandb beside the same folder passes."""
+    import importlib.machinery
+    import types
+
+    module, make_args = SCRIPTS[script]
+    (tmp_path / "wandb").mkdir()
+    monkeypatch.syspath_prepend(str(tmp_path))
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: real(name, *a) if name != "wandb" else
+                        importlib.machinery.PathFinder.find_spec("wandb", [str(tmp_path)]))
+    with pytest.raises(ValueError) as error:
+        module.validate_args(make_args(track=True))
+    assert str(error.value).startswith("--track must be used with wandb installed") and "\n" not in str(error.value)
+    assert "pip install -e '.[track]'" in str(error.value)
+    installed = types.ModuleType("wandb")
+    installed.__spec__ = importlib.machinery.ModuleSpec("wandb", None, origin="site-packages/wandb/__init__.py")
+    monkeypatch.setattr(importlib.util, "find_spec", real)
+    monkeypatch.setitem(sys.modules, "wandb", installed)
+    module.validate_args(make_args(track=True))
+
+
+@pytest.mark.skipif(importlib.util.find_spec("wandb") is None, reason="needs wandb (the track extra)")
+def test_a_tracked_run_runs_with_the_real_wandb_offline(tmp_path, script_path):
+    """The real wandb (offline: no server): a tracked run ends and leaves its offline W&B run."""
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_DIR": str(tmp_path), "WANDB_SILENT": "true"}
+    result = subprocess.run([sys.executable, script_path("sac_rr.py"), "--env-id", "InvertedPendulum-v5",
+                             "--total-timesteps", "110", "--learning-starts", "100", "--batch-size", "16",
+                             "--hidden-dim", "16", "--eval-interval", "110", "--eval-episodes", "1", "--track",
+                             "--wandb-tags", "mine", "--num-threads", "1", "--no-progress-bar"], cwd=tmp_path,
+                            env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    wandb_id = json.loads(next((tmp_path / "runs").glob("*/config.json")).read_text())["wandb_id"]
+    assert list((tmp_path / "wandb").glob(f"offline-run-*-{wandb_id}"))  # the run's own id
+
+
+def test_wandb_tags_from_the_flag_and_from_wandb_tags_join_the_runs_own(tmp_path, monkeypatch):
+    """--wandb-tags a,b and W&B's own WANDB_TAGS (which wandb.init(tags=...) would otherwise override) add to
+    the tags the run sets itself (exp_name, env id, rrK), each once, in order."""
+    import importlib.machinery
+    import types
+
+    calls = []
+    fake = types.ModuleType("wandb")
+    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
+    fake.init = lambda **kwargs: calls.append(kwargs)
+    fake.define_metric = lambda name, step_metric: None
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    monkeypatch.setenv("WANDB_TAGS", "sweep7, a")
+    monkeypatch.chdir(tmp_path)
+    trained(sac_rr, sac_args(total_timesteps=210, learning_starts=200, track=True, wandb_tags="a,b"))
+    assert calls[0]["tags"] == ["sac", "Hopper-v5", "rr1", "a", "b", "sweep7"]
+    monkeypatch.delenv("WANDB_TAGS")
+    trained(sac_rr, sac_args(total_timesteps=210, learning_starts=200, track=True))
+    assert calls[1]["tags"] == ["sac", "Hopper-v5", "rr1"]
+
+
+@pytest.mark.parametrize("script", list(SCRIPTS))
+def test_one_exp_name_per_algorithm_however_it_is_launched(script):
+    """A plain run, --method <the script's first method> and the sweep's entry for it record one exp_name, the
+    method's: openrlbenchmark and W&B find the algorithm under one name."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmark"))
+    import sweep
+
+    module = SCRIPTS[script][0]
+    first = list(module.METHODS)[0]
+    env_id = "cartpole-swingup" if script == "scaleac_pixel" else "Hopper-v5"
+    point, = sweep.expand_grid({"methods": [first], "env_ids": [env_id], "replay_ratios": [1], "seeds": [1]})
+    names = {module.resolve(module.parse_args([])).exp_name, module.resolve(module.parse_args(["--method", first])).exp_name,
+             module.resolve(module.Args()).exp_name, module.resolve(module.parse_args(point.argv(0))).exp_name}
+    assert names == {first}
+
+
+@pytest.mark.parametrize("script, argv, says", [
+    ("scaleac_state", ["--method", "sr-sac"], "--method sr-sac: a method of sac_rr.py (python sac_rr.py --method sr-sac)"),
+    ("sac_rr", ["--method=drqv2"], "--method drqv2: a method of scaleac_pixel.py"),
+    ("scaleac_pixel", ["--method", "redq"], "--method redq: a method of scaleac_state.py"),
+])
+def test_a_method_of_another_script_names_the_script_that_runs_it(script, argv, says):
+    module = SCRIPTS[script][0]
+    with pytest.raises(module.FlagError, match="^" + re.escape(says)):
+        module.parse_args(argv)
+    assert set(module.SCRIPT_OF_METHOD) == set(sac_rr.METHODS) | set(sa.METHODS) | set(px.METHODS)
+    assert {m for m, s in module.SCRIPT_OF_METHOD.items() if s == f"{script}.py"} == set(module.METHODS)
+
+
+@pytest.mark.parametrize("script, env_id, suggestion", [
+    ("scaleac_state", "Humanod-v5", "Humanoid-v5"), ("sac_rr", "hopper-hopp", "hopper-hop"),
+    ("scaleac_pixel", "hopper-hopp", "hopper-hop"), ("scaleac_pixel", "walkr-walk", "walker-walk")])
+def test_a_mistyped_env_id_says_did_you_mean(script, env_id, suggestion, rendering):
+    module, make_args = SCRIPTS[script]
+    with pytest.raises(module.FlagError, match=f"^--env-id must be .*; did you mean {suggestion}\\?$"):
+        module.validate_args(make_args(env_id=env_id))
 
 
 @pytest.mark.parametrize("script, argv, words", [

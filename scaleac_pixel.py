@@ -2,7 +2,7 @@
 # Paper: "ScaleAC: Scale Actor-Critic by Replay Ratio": Algorithm 2 (`# Line k` marks its lines), the
 # target and losses of Eq. (13)-(15), Shrink & Perturb (Eq. (6)-(7)) on encoder, actor and critic, random
 # shift, dormant neurons (Definition 1, Eq. (5)). Docs: docs/scaleac_pixel.md (Algorithm 2 line by line).
-#   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8   (--method visual-scaleac, the default)
+#   visual ScaleAC: python scaleac_pixel.py --env-id hopper-hop --replay-ratio 8   (--method visual-scaleac)
 #   DrQ-v2:         python scaleac_pixel.py --method drqv2 --env-id hopper-hop   (--num-critics 2 --replay-ratio 0.5
 #                       --actor-q min --no-shrink-perturb)
 #   Adaptive RR:    python scaleac_pixel.py --method adaptive-rr --env-id hopper-hop   (the same and --adaptive-rr)
@@ -180,10 +180,11 @@ class Args:
     resume: Optional[str] = None
     """continue the run of this checkpoint (a checkpoint file or its run directory)"""
     save_model: bool = False
-    """save encoder, actor and critic alone: at the end to `runs/{run_name}/{exp_name}.model`, and at each evaluation that
-    beats the best so far (eval/episodic_return) to `runs/{run_name}/best.model`"""
+    """save encoder, actor and critic alone: at the end to `runs/{run_name}/{exp_name}.model`, and at each
+    evaluation that beats the best so far (eval/episodic_return) to `runs/{run_name}/best.model`"""
     drop_final_replay: bool = False
-    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it, --resume not"""
+    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it,
+    --resume cannot go on from it"""
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
@@ -559,6 +560,44 @@ def dormant_ratios(activations: list, tau: float):
 
 
 # ---------------------------------------------------------------------------------------------
+# Plasticity beyond the dormant ratio: feature rank and norm, weight and gradient norms, distance from theta_0
+# ---------------------------------------------------------------------------------------------
+SRANK_DELTA = 0.01  # srank keeps the top singular values that sum to 1 - delta of all (Kumar et al. 2021)
+
+
+def feature_ranks(features: torch.Tensor) -> tuple:
+    """srank (Kumar et al. 2021): the smallest k whose top-k singular values (unsquared) sum to at least
+    1 - delta of their total; effective rank (Roy & Vetterli 2007): exp(-sum_i p_i log p_i), p = sigma / sum
+    sigma. `features` is [B, H] or [N, B, H] (one value per member); both are at most min(B, H), and 0 for a
+    layer of zeros. In float64, so that equal singular values stay equal."""
+    sigma = torch.linalg.svdvals(features.double())
+    total = sigma.sum(-1, keepdim=True)
+    share = sigma / total.clamp_min(torch.finfo(torch.float64).tiny)
+    srank = ((share.cumsum(-1) < 1 - SRANK_DELTA).sum(-1) + 1).double()
+    effective = torch.exp(-(share * share.clamp_min(torch.finfo(torch.float64).tiny).log()).sum(-1))
+    silent = total.squeeze(-1) == 0
+    return torch.where(silent, 0.0, srank), torch.where(silent, 0.0, effective)
+
+
+def parameter_measures(params: list, initial: list, members: bool) -> dict:
+    """One network's ||theta||, the gradient norm of its last update and their ratio, and ||theta - theta_0||,
+    total and relative to ||theta_0||; with `members`, per ensemble member (the stacked [N, ...] parameters)
+    and averaged over the ensemble."""
+    def norm(tensors):  # the L2 norm over all tensors, per member: [N], or [1]
+        rows = [t.double().flatten(1) if members else t.double().reshape(1, -1) for t in tensors]
+        return sum(row.pow(2).sum(1) for row in rows).sqrt()
+
+    weight, distance = norm(params), norm([p - p0 for p, p0 in zip(params, initial)])
+    out = {"weight_norm": weight.mean(), "distance_to_init": distance.mean(),
+           "relative_distance_to_init": (distance / norm(initial)).mean()}
+    grads = [p.grad for p in params if p.grad is not None]
+    if len(grads) == len(params):  # none before the first update
+        grad = norm(grads)
+        out.update(grad_norm=grad.mean(), grad_to_weight_norm=(grad / weight).mean())
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # The pieces of Algorithm 2
 # ---------------------------------------------------------------------------------------------
 def sample_target_indices(num_critics: int, num_min_critics: int, device) -> torch.Tensor:
@@ -710,6 +749,24 @@ class VisualScaleAC:
             total, per_layer = dormant_ratios(activations, tau)
             out[f"dormant/{name}"] = total
             out.update({f"dormant/{name}_layer{i + 1}": v for i, v in enumerate(per_layer)})
+        return out
+
+    @torch.no_grad()
+    def plasticity(self, data: dict) -> dict:
+        """On the dormant ratio's samples: the penultimate features' srank, effective rank and batch-mean L2
+        norm (the critic's per head, averaged; a 1024-wide head seen on --dormant-batch-size 256 samples has
+        rank at most 256: the sample's bound, not the layer's), and each network's weight norm, its last
+        update's gradient norm, their ratio and its distance from the run's original theta_0 (the critic's
+        shared trunk and heads as one network)."""
+        h, out = self.encoder(data["obs"].float()), {}
+        for name, features in [("critic", self.critic.hidden_activations(h, data["actions"])[-1]),
+                               ("actor", self.actor.hidden_activations(h)[-1])]:
+            srank, effective = feature_ranks(features)
+            out.update({f"plasticity/{name}_srank": srank.mean(), f"plasticity/{name}_effective_rank": effective.mean(),
+                        f"plasticity/{name}_feature_norm": features.norm(dim=-1).mean()})
+        for name, network in self.networks().items():
+            measures = parameter_measures(list(network.parameters()), self.initial_params[name], members=False)
+            out.update({f"plasticity/{name}_{key}": value for key, value in measures.items()})
         return out
 
     def state_dict(self) -> dict:
@@ -872,22 +929,23 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
 
             # the measurements see the agent as trained up to step t, before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0 and rb.has_samples():
-                run.log(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+                data = rb.sample(args.dormant_batch_size, measure_rng)
+                run.log({**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)}, global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode's, for --capture-video
                 returns = evaluate(agent, eval_env, args, args.seed + EVAL_SEED_OFFSET + global_step, frames)
                 progress.last_eval = float(np.mean(returns))
-                run.log({"eval/episodic_return": progress.last_eval, "eval/episodic_return_std": float(np.std(returns))},
-                        global_step, video=frames)
+                run.log({"eval/episodic_return": progress.last_eval,
+                         "eval/episodic_return_std": float(np.std(returns))}, global_step, video=frames)
                 run.log({"eval/episodic_return_by_frame": progress.last_eval}, global_step * args.action_repeat)
 
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:  # Line 18: t mod T_R = 0
                 # the dormant ratio just before and after, on the same samples: the drop S&P causes
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval and rb.has_samples() \
                     else None
-                before = agent.dormant(data, args.dormant_tau) if data else {}
+                before = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
                 agent.shrink_perturb()  # Line 19: Eq. (6)-(7)
-                after = agent.dormant(data, args.dormant_tau) if data else {}
+                after = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
                 progress.shrink_perturb_steps.append(global_step)
                 run.log({**{f"{k}_before_shrink_perturb": v for k, v in before.items()},
                          **{f"{k}_after_shrink_perturb": v for k, v in after.items()},
@@ -1046,14 +1104,16 @@ def parse_args(argv: list) -> Args:
                             f"{SCRIPT_OF_METHOD[value]} --method {value}); {SCRIPT}.py runs {', '.join(mine)}")
     typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
     if typed.resume:
-        defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
+        defaults = method_defaults(Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu"))))
     else:
         defaults = method_defaults(Args(method=typed.method, env_id=typed.env_id))
     return read_flags(argv, defaults)
 
 
 def method_defaults(args: Args) -> Args:
-    return replace(args, **method_settings(args.method, args.env_id))
+    """The --method's settings on its task (method_settings) for each field left None: the command line's defaults."""
+    settings = method_settings(args.method, args.env_id)
+    return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) is None})
 
 
 RUN_SETTINGS_FROM = "eval_interval"  # Args' fields from this one on are the run's (--help's second group)
@@ -1088,14 +1148,16 @@ def field_docs(cls) -> dict:
 
 
 def checkpoint_flags(checkpoint: dict) -> dict:
-    """The flags a checkpoint's run was given, as this version's Args takes them, each one it left unset (None or
-    auto) as the run resolved it (the checkpoint's `settings`), so that a resume goes on as the run ran even where
-    a default has changed since. A checkpoint from before the settings were kept (2026-12-25) resolves them anew;
-    one from before --method was a setting of its own ran the default method, all of its settings given."""
-    settings = checkpoint.get("settings", {})
-    stored = {name: settings.get(name, value) if value is None or value == "auto" else value
-              for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
-    return {**stored, "method": stored.get("method") or Args().method}
+    """The flags a checkpoint's run was given, as this version's Args takes them; where one left unset (None or
+    auto) would now resolve to another value than the run's (its `settings`: a default changed since), the
+    run's value, so that a resume goes on as the run ran. A checkpoint from before the settings were kept
+    (2026-12-25) resolves them anew; one from before --method was a setting of its own ran the default method,
+    all of its settings given."""
+    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    stored["method"] = stored.get("method") or Args().method
+    today, settings = vars(resolve(Args(**stored))), checkpoint.get("settings", {})
+    return {**stored, **{name: settings[name] for name, value in stored.items() if value in (None, "auto")
+                         and name in settings and today[name] not in (None, "auto", settings[name])}}
 
 
 FLAG_RULES = [  # what each numeric flag must be
@@ -1201,8 +1263,8 @@ class Run:
         configure_rendering(args.capture_video)  # before the checks import dm_control
         resolved = validate_args(args)
         if self.checkpoint:  # a shorter run than the checkpoint's would drop transitions (its replay is smaller)
-            check_resume_flags(resolved, self.checkpoint, self.checkpoint.get("settings") or  # before they were kept:
-                               vars(resolve(Args(**checkpoint_flags(self.checkpoint)))))  # its flags resolved anew
+            check_resume_flags(resolved, self.checkpoint, self.checkpoint.get("settings") or old_settings(
+                self.checkpoint, vars(resolve(Args(**checkpoint_flags(self.checkpoint))))))
             run_dir = os.path.dirname(self.checkpoint["path"])
             if "buffer" not in self.checkpoint:
                 raise CheckpointError(f"--resume {run_dir}: its final checkpoint was written without the replay buffer "
@@ -1316,16 +1378,18 @@ class Run:
         return self.progress
 
     def log(self, values: dict, step: int, video: Optional[list] = None) -> None:
-        """Scalars under their tags at `step` (the agent step; a `*_by_frame` tag's: its frame count); console lines for episodes (one per PRINT_INTERVAL_S) and evaluations; --capture-video's
-        frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
+        """Scalars under their tags at `step` (the agent step; a `*_by_frame` tag's: its frame count); console
+        lines for episodes (one per PRINT_INTERVAL_S) and evaluations; --capture-video's frames as
+        videos/{run_name}/eval_{step}.mp4 (to W&B with --track); with --save-model, best.model at a best evaluation."""
         for tag, value in values.items():
             if tag.endswith("_by_frame"):  # logged at its frame count, past the run's agent step
                 self.by_frame.append([tag, step, float(value)])
             self.writer.add_scalar(tag, float(value), step)
-        if self.args.save_model and float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:
-            self.best_eval = float(values["eval/episodic_return"])  # the agent as evaluated: the best so far
-            write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
-                             {"global_step": step, "eval/episodic_return": self.best_eval})
+        if float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:  # kept with or without the flag
+            self.best_eval = float(values["eval/episodic_return"])
+            if self.args.save_model:  # the agent as evaluated, the best so far
+                write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
+                                 {"global_step": step, "eval/episodic_return": self.best_eval})
         episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
         if "charts/episodic_return" in values and episode_line_due:
             self.last_episode_line = time.time()
@@ -1560,13 +1624,19 @@ def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> d
     return {**state, "path": path}
 
 
+def old_settings(checkpoint: dict, resolved: dict) -> dict:
+    """The settings of a run from before checkpoints kept them: its flags resolved as today's, less those it
+    left None or auto (what they resolved to then is not known: this run's value is taken)."""
+    return {name: value for name, value in resolved.items() if checkpoint["args"].get(name, "") not in (None, "auto")}
+
+
 def check_resume_flags(settings: Args, checkpoint: dict, stored: dict) -> None:
-    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`), naming each
-    flag, unless it may change on resume (a flag newer than the checkpoint takes this run's value): a flag left
-    None and the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
+    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`; a flag newer
+    than the checkpoint, its default), naming each flag, unless it may change on resume: a flag left None and
+    the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
     length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})" for k, v in sorted(vars(settings).items())
-              if k not in RESUMABLE_FLAGS and k in checkpoint["args"] and k in stored and v != stored[k]]
+              if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")
@@ -1668,7 +1738,8 @@ def write_model_file(agent, args: Args, path: str, evaluation: Optional[dict] = 
     `evaluate` (below), a video or your own code."""
     obs_shape = (agent.encoder.convs[0].in_channels, FRAME_SIZE, FRAME_SIZE)
     save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args), "commit": git_commit(),
-                     "evaluation": evaluation, "torch": str(torch.__version__), **machine(agent.device), "obs_shape": list(obs_shape),
+                     "evaluation": evaluation, "torch": str(torch.__version__), **machine(agent.device),
+                     "obs_shape": list(obs_shape),
                      "act_dim": agent.actor.fc_mu.out_features,
                      **{name: module.state_dict() for name, module in agent.networks().items()}}, path)
 

@@ -43,6 +43,7 @@ LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SAC / REDQ clamp of the policy's log si
 SR_SAC_LOG_STD_RANGE = (-10.0, 2.0)  # SR-SAC's log sigma range, reached through a tanh
 ORTHOGONAL_GAIN = math.sqrt(2.0)  # SR-SAC's (jaxrl's) default_init scale
 TANH_EPS = 1e-6  # keeps log(1 - tanh^2) finite at the action bounds
+LAYER_NORM_EPS = 1e-6  # --critic-norm layer: flax's LayerNorm default, which RLPD's critics use
 EVAL_SEED_OFFSET = 10_000  # the evaluation env's seed: seed + this
 MEASURE_SEED_OFFSET = 20_000  # the measurements' own generator's seed: seed + this
 
@@ -106,6 +107,8 @@ class Args:
     """Adam learning rate of the temperature beta"""
     hidden_dim: int = 256
     """width of the two hidden layers of actor and critics"""
+    critic_norm: Literal["none", "layer"] = "none"
+    """the critics' hidden layers: none (the paper's), or layer: Linear -> LayerNorm -> ReLU, RLPD's critics"""
     autotune: bool = True
     """automatic entropy tuning of the temperature beta"""
     init_temperature: float = 1.0
@@ -113,7 +116,8 @@ class Args:
     target_entropy: Optional[float] = None
     """entropy target (None = suite default: REDQ's MBPO values on MuJoCo, else -|A|; SR-SAC's -|A|/2 on DMC)"""
     network_style: Literal["auto", "redq", "sr-sac"] = "auto"
-    """initialisation and log-sigma range of actor and critics (docs): REDQ's; SR-SAC's; auto: REDQ's on MuJoCo"""
+    """initialisation and log-sigma range of actor and critics (docs/scaleac_state.md): REDQ's; SR-SAC's;
+    auto: REDQ's on MuJoCo, SR-SAC's on DMC"""
 
     # Evaluation, dormant neurons and logging
     eval_interval: int = 5000
@@ -164,7 +168,8 @@ class Args:
     """save the actor and critics alone: at the end to `runs/{run_name}/{exp_name}.model`, and at each evaluation that
     beats the best so far (eval/episodic_return) to `runs/{run_name}/best.model`"""
     drop_final_replay: bool = False
-    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it, --resume not"""
+    """write the final checkpoint without its replay buffer (a pixel run's is ~20 GB): evaluate reads it,
+    --resume cannot go on from it"""
     compile: bool = False
     """torch.compile the update step (works on CPU and GPU; the first updates pay the compile time)"""
     cudagraphs: bool = False
@@ -271,23 +276,45 @@ class EnsembleLinear(nn.Module):
         return torch.baddbmm(bias, x, weight)
 
 
-class EnsembleCritic(nn.Module):
-    """N soft Q-functions Q_i(s, a), each an MLP of two ReLU layers of --hidden-dim units, in one pass."""
+class EnsembleLayerNorm(nn.Module):
+    """LayerNorm over the features of each of N members, with a learnable scale and bias per member, as
+    RLPD's critics (flax's nn.LayerNorm: scale 1, bias 0, eps 1e-6)."""
 
-    def __init__(self, num_critics: int, obs_dim: int, act_dim: int, hidden_dim: int, style: str = "redq"):
+    def __init__(self, num_members: int, features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num_members, 1, features))
+        self.bias = nn.Parameter(torch.zeros(num_members, 1, features))
+
+    def forward(self, x: torch.Tensor, members: Optional[torch.Tensor] = None) -> torch.Tensor:
+        weight, bias = (self.weight, self.bias) if members is None else (self.weight[members], self.bias[members])
+        return torch.addcmul(bias, F.layer_norm(x, x.shape[-1:], eps=LAYER_NORM_EPS), weight)
+
+
+class EnsembleCritic(nn.Module):
+    """N soft Q-functions Q_i(s, a), each an MLP of two ReLU layers of --hidden-dim units, in one pass; with
+    norm="layer" (--critic-norm) each hidden layer is Linear -> LayerNorm -> ReLU (RLPD's critics)."""
+
+    def __init__(self, num_critics: int, obs_dim: int, act_dim: int, hidden_dim: int, style: str = "redq",
+                 norm: str = "none"):
         super().__init__()
         self.num_critics = num_critics
         self.fc1 = EnsembleLinear(num_critics, obs_dim + act_dim, hidden_dim, style)
         self.fc2 = EnsembleLinear(num_critics, hidden_dim, hidden_dim, style)
         self.fc3 = EnsembleLinear(num_critics, hidden_dim, 1, style)
+        if norm == "layer":  # made after the linear layers: their initialisation draws stay the plain critic's
+            self.norm1 = EnsembleLayerNorm(num_critics, hidden_dim)
+            self.norm2 = EnsembleLayerNorm(num_critics, hidden_dim)
+        self.norm = norm
 
     def hidden_activations(self, obs, action, members=None) -> list:
         n = self.num_critics if members is None else len(members)
         x = torch.cat([obs, action], dim=-1)
         x = x.expand(n, *x.shape) if x.dim() == 2 else x  # same batch for every critic: a view, no copy
-        # in place on the matmul output (its backward does not need it): one [N, B, H] buffer fewer
-        h1 = F.relu_(self.fc1(x, members))
-        h2 = F.relu_(self.fc2(h1, members))
+        # in place on the matmul (or LayerNorm) output, which its backward does not need: one [N, B, H] buffer fewer
+        h1 = self.fc1(x, members)
+        h1 = F.relu_(self.norm1(h1, members) if self.norm == "layer" else h1)
+        h2 = self.fc2(h1, members)
+        h2 = F.relu_(self.norm2(h2, members) if self.norm == "layer" else h2)
         return [h1, h2]
 
     def forward(self, obs, action, members=None) -> torch.Tensor:
@@ -440,6 +467,44 @@ def dormant_ratios(activations: list, tau: float):
 
 
 # ---------------------------------------------------------------------------------------------
+# Plasticity beyond the dormant ratio: feature rank and norm, weight and gradient norms, distance from theta_0
+# ---------------------------------------------------------------------------------------------
+SRANK_DELTA = 0.01  # srank keeps the top singular values that sum to 1 - delta of all (Kumar et al. 2021)
+
+
+def feature_ranks(features: torch.Tensor) -> tuple:
+    """srank (Kumar et al. 2021): the smallest k whose top-k singular values (unsquared) sum to at least
+    1 - delta of their total; effective rank (Roy & Vetterli 2007): exp(-sum_i p_i log p_i), p = sigma / sum
+    sigma. `features` is [B, H] or [N, B, H] (one value per member); both are at most min(B, H), and 0 for a
+    layer of zeros. In float64, so that equal singular values stay equal."""
+    sigma = torch.linalg.svdvals(features.double())
+    total = sigma.sum(-1, keepdim=True)
+    share = sigma / total.clamp_min(torch.finfo(torch.float64).tiny)
+    srank = ((share.cumsum(-1) < 1 - SRANK_DELTA).sum(-1) + 1).double()
+    effective = torch.exp(-(share * share.clamp_min(torch.finfo(torch.float64).tiny).log()).sum(-1))
+    silent = total.squeeze(-1) == 0
+    return torch.where(silent, 0.0, srank), torch.where(silent, 0.0, effective)
+
+
+def parameter_measures(params: list, initial: list, members: bool) -> dict:
+    """One network's ||theta||, the gradient norm of its last update and their ratio, and ||theta - theta_0||,
+    total and relative to ||theta_0||; with `members`, per ensemble member (the stacked [N, ...] parameters)
+    and averaged over the ensemble."""
+    def norm(tensors):  # the L2 norm over all tensors, per member: [N], or [1]
+        rows = [t.double().flatten(1) if members else t.double().reshape(1, -1) for t in tensors]
+        return sum(row.pow(2).sum(1) for row in rows).sqrt()
+
+    weight, distance = norm(params), norm([p - p0 for p, p0 in zip(params, initial)])
+    out = {"weight_norm": weight.mean(), "distance_to_init": distance.mean(),
+           "relative_distance_to_init": (distance / norm(initial)).mean()}
+    grads = [p.grad for p in params if p.grad is not None]
+    if len(grads) == len(params):  # none before the first update
+        grad = norm(grads)
+        out.update(grad_norm=grad.mean(), grad_to_weight_norm=(grad / weight).mean())
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # The pieces of Algorithm 1
 # ---------------------------------------------------------------------------------------------
 def random_amplitude_scaling(data: dict, low: float, high: float) -> dict:
@@ -485,8 +550,10 @@ class ScaleAC:
         self.args, self.device, style = args, device, args.network_style
         self.actor = Actor(obs_dim, act_dim, args.hidden_dim, action_low, action_high, style).to(device)
         # Line 1: N critics phi_i and targets phi_bar_i <- phi_i
-        self.qf = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim, style).to(device)
-        self.qf_target = EnsembleCritic(args.num_critics, obs_dim, act_dim, args.hidden_dim, style).to(device)
+        critic = dict(num_critics=args.num_critics, obs_dim=obs_dim, act_dim=act_dim, hidden_dim=args.hidden_dim,
+                      style=style, norm=args.critic_norm)
+        self.qf = EnsembleCritic(**critic).to(device)
+        self.qf_target = EnsembleCritic(**critic).to(device)
         self.qf_target.load_state_dict(self.qf.state_dict())
         self.qf_target.requires_grad_(False)
         self.log_alpha = torch.full((), math.log(args.init_temperature), device=device, requires_grad=args.autotune)
@@ -590,6 +657,23 @@ class ScaleAC:
         out.update({f"dormant/actor_layer{i + 1}": v for i, v in enumerate(actor_layers)})
         return out
 
+    @torch.no_grad()
+    def plasticity(self, data: dict) -> dict:
+        """On the dormant ratio's samples: the penultimate features' srank, effective rank and batch-mean L2
+        norm, each network's weight norm, its last update's gradient norm, their ratio and its distance from
+        the run's original theta_0 / phi_0 (the critics' per member, averaged over the ensemble)."""
+        out = {}
+        for name, features, network, members in [
+                ("critic", self.qf.hidden_activations(data["obs"], data["actions"])[-1], "qf", True),
+                ("actor", self.actor.hidden_activations(data["obs"])[-1], "actor", False)]:
+            srank, effective = feature_ranks(features)
+            out.update({f"plasticity/{name}_srank": srank.mean(), f"plasticity/{name}_effective_rank": effective.mean(),
+                        f"plasticity/{name}_feature_norm": features.norm(dim=-1).mean()})
+            measures = parameter_measures(list(getattr(self, network).parameters()), self.initial_params[network],
+                                          members)
+            out.update({f"plasticity/{name}_{key}": value for key, value in measures.items()})
+        return out
+
     def state_dict(self) -> dict:
         """All a resume needs of the agent: networks, optimizers, the temperature and theta_0 / phi_0."""
         return {**{name: getattr(self, name).state_dict() for name in self.STATEFUL},
@@ -661,7 +745,8 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
 
             # the measurements see the agent as trained up to step t, before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
-                run.log(agent.dormant(rb.sample(args.dormant_batch_size, measure_rng), args.dormant_tau), global_step)
+                data = rb.sample(args.dormant_batch_size, measure_rng)
+                run.log({**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)}, global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode's, for --capture-video
                 seed = args.seed + EVAL_SEED_OFFSET + global_step  # each evaluation's own episodes
@@ -673,9 +758,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
             if args.shrink_perturb and global_step % args.shrink_perturb_interval == 0:  # Line 18: t mod T_R = 0
                 # the dormant ratio just before and after, on the same samples: the drop S&P causes
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
-                before = agent.dormant(data, args.dormant_tau) if data else {}
+                before = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
                 agent.shrink_perturb()  # Line 19: Eq. (6)-(7)
-                after = agent.dormant(data, args.dormant_tau) if data else {}
+                after = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
                 progress.shrink_perturb_steps.append(global_step)
                 run.log({**{f"{k}_before_shrink_perturb": v for k, v in before.items()},
                          **{f"{k}_after_shrink_perturb": v for k, v in after.items()},
@@ -772,8 +857,11 @@ def make_env(env_id: str, seed: int, capture_video: bool = False, max_episode_st
 
 # -- Input checks: one line naming the flag, before any environment or network is built --------
 def dmc_tasks() -> tuple:
-    """Every DeepMind Control Suite task, as (domain, task)."""
-    from dm_control import suite
+    """Every DeepMind Control Suite task, as (domain, task); none where dm_control cannot load (no OpenGL)."""
+    try:  # dm_control loads the OpenGL backend on import
+        from dm_control import suite
+    except (ImportError, RuntimeError, AttributeError, OSError):
+        return ()
     return suite.ALL_TASKS
 
 
@@ -821,14 +909,16 @@ def parse_args(argv: list) -> Args:
                             f"{SCRIPT_OF_METHOD[value]} --method {value}); {SCRIPT}.py runs {', '.join(mine)}")
     typed = read_flags([a for a in argv if a not in ("-h", "--help")], method_defaults(Args()))  # --help: below
     if typed.resume:
-        defaults = Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu")))
+        defaults = method_defaults(Args(**checkpoint_flags(load_checkpoint(typed.resume, SCRIPT, "cpu"))))
     else:
         defaults = method_defaults(Args(method=typed.method, env_id=typed.env_id))
     return read_flags(argv, defaults)
 
 
 def method_defaults(args: Args) -> Args:
-    return replace(args, **method_settings(args.method, args.env_id))
+    """The --method's settings on its task (method_settings) for each field left None: the command line's defaults."""
+    settings = method_settings(args.method, args.env_id)
+    return replace(args, **{name: value for name, value in settings.items() if getattr(args, name) is None})
 
 
 RUN_SETTINGS_FROM = "eval_interval"  # Args' fields from this one on are the run's (--help's second group)
@@ -863,14 +953,16 @@ def field_docs(cls) -> dict:
 
 
 def checkpoint_flags(checkpoint: dict) -> dict:
-    """The flags a checkpoint's run was given, as this version's Args takes them, each one it left unset (None or
-    auto) as the run resolved it (the checkpoint's `settings`), so that a resume goes on as the run ran even where
-    a default has changed since. A checkpoint from before the settings were kept (2026-12-25) resolves them anew;
-    one from before --method was a setting of its own ran the default method, all of its settings given."""
-    settings = checkpoint.get("settings", {})
-    stored = {name: settings.get(name, value) if value is None or value == "auto" else value
-              for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
-    return {**stored, "method": stored.get("method") or Args().method}
+    """The flags a checkpoint's run was given, as this version's Args takes them; where one left unset (None or
+    auto) would now resolve to another value than the run's (its `settings`: a default changed since), the
+    run's value, so that a resume goes on as the run ran. A checkpoint from before the settings were kept
+    (2026-12-25) resolves them anew; one from before --method was a setting of its own ran the default method,
+    all of its settings given."""
+    stored = {name: value for name, value in checkpoint["args"].items() if name in {f.name for f in fields(Args)}}
+    stored["method"] = stored.get("method") or Args().method
+    today, settings = vars(resolve(Args(**stored))), checkpoint.get("settings", {})
+    return {**stored, **{name: settings[name] for name, value in stored.items() if value in (None, "auto")
+                         and name in settings and today[name] not in (None, "auto", settings[name])}}
 
 
 FLAG_RULES = [  # what each numeric flag must be
@@ -997,8 +1089,8 @@ class Run:
         act_dim = self.envs[0].action_space.shape[0]
         self.flags, self.args = args, resolve(args, act_dim)
         if self.checkpoint:  # the settings its run used (before they were kept: its flags resolved as today's)
-            check_resume_flags(self.args, self.checkpoint, self.checkpoint.get("settings") or
-                               vars(resolve(Args(**checkpoint_flags(self.checkpoint)), act_dim)))
+            check_resume_flags(self.args, self.checkpoint, self.checkpoint.get("settings") or old_settings(
+                self.checkpoint, vars(resolve(Args(**checkpoint_flags(self.checkpoint)), act_dim))))
         self.last_save = self.checkpoint["run"]["global_step"] if self.checkpoint else None
         self.best_eval = self.checkpoint.get("best_eval", -math.inf) if self.checkpoint else -math.inf  # best.model's
         self.stop, self.sps_origin, self.last_episode_line = 0, None, -math.inf
@@ -1087,13 +1179,15 @@ class Run:
 
     def log(self, values: dict, step: int, video: Optional[list] = None) -> None:
         """Scalars under their tags at env step `step`; console lines for episodes (one per PRINT_INTERVAL_S)
-        and evaluations; --capture-video's frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track)."""
+        and evaluations; --capture-video's frames as videos/{run_name}/eval_{step}.mp4 (to W&B with --track);
+        with --save-model, best.model at an evaluation that beats every one before."""
         for tag, value in values.items():
             self.writer.add_scalar(tag, float(value), step)
-        if self.args.save_model and float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:
-            self.best_eval = float(values["eval/episodic_return"])  # the agent as evaluated: the best so far
-            write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
-                             {"global_step": step, "eval/episodic_return": self.best_eval})
+        if float(values.get("eval/episodic_return", -math.inf)) > self.best_eval:  # kept with or without the flag
+            self.best_eval = float(values["eval/episodic_return"])
+            if self.args.save_model:  # the agent as evaluated, the best so far
+                write_model_file(self.state["agent"], self.args, os.path.join(self.dir, BEST_MODEL_NAME),
+                                 {"global_step": step, "eval/episodic_return": self.best_eval})
         episode_line_due = self.lines and time.time() - self.last_episode_line >= PRINT_INTERVAL_S
         if "charts/episodic_return" in values and episode_line_due:
             self.last_episode_line = time.time()
@@ -1322,13 +1416,19 @@ def load_checkpoint(path: str, script: str, device, flag: str = "--resume") -> d
     return {**state, "path": path}
 
 
+def old_settings(checkpoint: dict, resolved: dict) -> dict:
+    """The settings of a run from before checkpoints kept them: its flags resolved as today's, less those it
+    left None or auto (what they resolved to then is not known: this run's value is taken)."""
+    return {name: value for name, value in resolved.items() if checkpoint["args"].get(name, "") not in (None, "auto")}
+
+
 def check_resume_flags(settings: Args, checkpoint: dict, stored: dict) -> None:
-    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`), naming each
-    flag, unless it may change on resume (a flag newer than the checkpoint takes this run's value): a flag left
-    None and the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
+    """Refuses a setting (resolved) that differs from the one the checkpoint's run used (`stored`; a flag newer
+    than the checkpoint, its default), naming each flag, unless it may change on resume: a flag left None and
+    the value it resolved to are the same run. Run refuses a run shorter than the checkpoint's once its
     length is resolved (its smaller replay would drop transitions, and the final save keep the loss)."""
     differ = [f"--{k.replace('_', '-')} {v!r} (checkpoint: {stored[k]!r})" for k, v in sorted(vars(settings).items())
-              if k not in RESUMABLE_FLAGS and k in checkpoint["args"] and k in stored and v != stored[k]]
+              if k not in RESUMABLE_FLAGS and k in stored and v != stored[k]]
     if differ:
         raise CheckpointError(f"--resume: the checkpoint is from another run configuration; these flags differ: "
                               f"{'; '.join(differ)}")

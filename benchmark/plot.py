@@ -103,9 +103,13 @@ def read_scalars(run_dir: str) -> dict:
 
 
 def load_runs(paths: list, given: Optional[dict] = None) -> list:
-    """The runs under `paths`: a sweep's finished runs, and runs started by hand (run_info says what they are)."""
-    runs = []
-    for run_dir in find_runs(paths):
+    """The runs under `paths`: a sweep's finished runs, and runs started by hand (run_info says what they are).
+    A run without run.json beside a sibling that has one is a sweep's run in its first minute: not yet a run."""
+    runs, found = [], find_runs(paths)
+    in_a_sweep = {os.path.dirname(d) for d in found if os.path.exists(os.path.join(d, "run.json"))}
+    for run_dir in found:
+        if os.path.dirname(run_dir) in in_a_sweep and not os.path.exists(os.path.join(run_dir, "run.json")):
+            continue
         config_path = os.path.join(run_dir, "config.json")  # written by the scripts: every flag, resolved
         config = json.load(open(config_path)) if os.path.exists(config_path) else {}
         if os.path.exists(os.path.join(run_dir, "run.json")):

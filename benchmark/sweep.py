@@ -188,8 +188,11 @@ def default_variant_labels(point: "Point") -> list:
     for path in sorted(glob.glob(PAPER_GRIDS)):
         with open(path) as f:
             grid = json.load(f)
-        if grid.get("variants") and point.method in grid["methods"] and point.env_id in grid["env_ids"] and \
-                point.replay_ratio in map(float, grid["replay_ratios"]):  # only these grids can hold it
+        def given(key: str) -> list:  # a grid's values of a key, its parts' included
+            return [value for part in [grid, *grid.get("parts", [])] for value in part.get(key, [])]
+
+        if grid.get("variants") and point.method in given("methods") and point.env_id in given("env_ids") and \
+                point.replay_ratio in map(float, given("replay_ratios")):  # only these grids can hold it
             grids.append(path)
     for path in grids:
         if path not in DEFAULT_VARIANTS:
@@ -211,9 +214,11 @@ def dmc_spelling(env_id: str) -> str:
 def without_default_variant(point: Point) -> Point:
     """A variant whose flags change nothing the script reads is the run without it: one run directory
     (and one run of the cost) for every grid that has that configuration."""
-    if not point.variant_flags:
+    if not point.variant:
         return point
     plain = replace(point, variant="", variant_flags=[])
+    if not point.variant_flags:  # a variant of no flags is the run without one
+        return replace(plain, default_variant=point.variant)
     if {**configuration(point), "run_name": None} != {**configuration(plain), "run_name": None}:
         return point
     return replace(plain, default_variant=point.variant)

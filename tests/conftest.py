@@ -145,3 +145,10 @@ def resolved_args(module, args, act_dim: int):
 
     return module.resolve(args, act_dim) if "act_dim" in inspect.signature(module.resolve).parameters \
         else module.resolve(args)
+
+
+@pytest.fixture(autouse=True)
+def no_wandb_tags_from_the_environment(monkeypatch):
+    """W&B's WANDB_TAGS joins a tracked run's tags (the scripts read it): the tests that check the tags set
+    their own, so one set on the machine running the tests does not leak in."""
+    monkeypatch.delenv("WANDB_TAGS", raising=False)

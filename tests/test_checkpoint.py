@@ -72,6 +72,9 @@ SIGKILL_CASES = {
     "scaleac_state-cartpole": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--env-id", "cartpole-swingup",
                                                     "--shrink-perturb-interval", "150", "--num-critics", "5"],
                                "shrink_perturb_steps"),
+    "scaleac_state-Hopper-layer-norm": ("scaleac_state.py", [*COMMON, *STATE_TOTAL, "--shrink-perturb-interval", "150",
+                                                             "--num-critics", "5", "--critic-norm", "layer"],
+                                        "shrink_perturb_steps"),  # RLPD's critics (issue 46)
     "scaleac_pixel-cartpole": ("scaleac_pixel.py", PIXEL, "shrink_perturb_steps"),
 }
 

@@ -440,3 +440,44 @@ def test_the_readmes_rlops_command_filters_on_what_the_scripts_log():
     assert set(names) == recorded and env_ids == list(dict.fromkeys(p.env_id for p in points))
     assert all(f'"{query["metric"]}"' in open(os.path.join(ROOT, script)).read()
                for script in ("sac_rr.py", "scaleac_state.py"))
+
+
+def test_learn_mds_worked_numbers_of_the_sp_section_are_the_demos_output():
+    """Each worked number in learn.md's S&P section, as the committed benchmark/results/shrink_perturb_small.txt
+    prints it (its tables' means over seeds and ranges; units per seed from its per-seed lines; the ratio
+    check), so that a change in the output or a slip in the prose fails here."""
+    with open(os.path.join(ROOT, "benchmark", "results", "shrink_perturb_small.txt")) as f:
+        text = f.read()
+    seeds = [json.loads(line) for line in text.splitlines() if line.startswith('{"seed"') and '"alpha"' in line]
+    tables, measure = {}, None
+    for line in text.splitlines():
+        if line.startswith(("critics' dormant ratio", "srank of the", "||phi - phi_0||")):
+            measure = line.split()[0 if line.startswith("srank") else 1]
+        elif line.startswith(("| alpha 0", "| alpha 1", "| no event")) and measure:
+            label, *cells = [cell.strip() for cell in line.strip("|").split("|")]
+            tables[(measure, label)] = [cell.split(" [")[0] for cell in cells]  # before, right after, 800, 1600
+            tables[(measure, label, "range")] = [cell.split(" [")[1].rstrip("]").split(", ") for cell in cells]
+    dormant, srank = (lambda label, i, m=m: tables[(m, label)][i] for m in ("dormant", "srank"))
+
+    def units(label_a: float, label_b: float) -> list:  # per seed, dormant units of 1,024 at 1,600 updates
+        runs = {alpha: {r["seed"]: r["1600"]["dormant"] for r in seeds if r["alpha"] == alpha} for alpha in (label_a, label_b)}
+        return sorted(round((runs[label_a][seed] - runs[label_b][seed]) * 1024) for seed in runs[label_a])
+
+    low, high = (float(v) * 100 for v in tables[("dormant", "alpha 0", "range")][1])
+    ratio = text.split("largest |ratio - alpha| over seeds and alphas: ")[1].split()[0]
+    fewer, moved = units(1.0, 0.5), [abs(u) for u in units(1.0, 0.8)]
+    expected = [
+        f"({dormant('alpha 0.5', 0)} to {dormant('alpha 0.5', 1)} on average",
+        f"({dormant('alpha 0.5', 3)} after 1,600 updates, against {dormant('no event', 3)} without",
+        f"{fewer[0]} to {fewer[-1]} fewer dormant units",
+        f"({srank('alpha 0.5', 0)} to {srank('alpha 0.5', 1)}, still {srank('alpha 0.5', 3)} after 1,600 updates",
+        f"({dormant('alpha 0', 3)} against {dormant('no event', 3)})",
+        f"({srank('alpha 0', 3)} against {srank('no event', 3)})",
+        f"({srank('alpha 0.8', 0)} to {srank('alpha 0.8', 1)}, {srank('alpha 0.8', 3)} after 1,600 updates",
+        f"({dormant('alpha 0.8', 3)} against {dormant('no event', 3)} after 1,600 updates: {min(moved)} to "
+        f"{max(moved)} units",
+        f"reads {low:.1f}-{high:.1f}% of the critics' units dormant", f"to within {ratio} of alpha"]
+    with open(os.path.join(ROOT, "docs", "learn.md")) as f:
+        learn = " ".join(f.read().split())
+    for sentence in expected:
+        assert sentence in learn, sentence

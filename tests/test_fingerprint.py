@@ -5,7 +5,8 @@ Seven short fixed-seed CPU runs (CASES; each has a Shrink & Perturb event or a r
 steps after its last one) are run twice on this machine, in the same process environment: with the
 scripts of this checkout, and with the scripts of the reference commit. What each run leaves is
 hashed (final parameters and optimizer state, replay rows, every logged scalar but the timing ones,
-the checkpoint's counters), and the two sides must agree. Both sides run on the same CPU, so its
+the checkpoint's counters), and the two sides must agree (a scalar only the checkout logs, a new
+measurement, changes nothing the reference computed and is no difference). Both sides run on the same CPU, so its
 float kernels (AVX2, AVX-512, ...) cancel out: the guard means the same on every machine.
 
 The reference commit is the last commit that changed tests/BEHAVIOUR_REFERENCE:
@@ -191,9 +192,11 @@ def differences(reference: dict, current: dict) -> list:
             found.append(f"{group}: {', '.join(changed[:8]) or '-'} differ"
                          + (f" (reference's {', '.join(gone[:8])})" if gone and gone != changed else ""))
     ref, cur = reference["scalars"], current["scalars"]
-    tags = sorted(tag for tag in set(ref) | set(cur) if ref.get(tag) != cur.get(tag))
+    # every tag the reference logged, as it logged it; a tag only the checkout logs is a new measurement
+    # (issue 46's plasticity/*), which changes nothing the reference computed
+    tags = sorted(tag for tag in ref if ref.get(tag) != cur.get(tag))
     if tags:
-        only = {tag: "checkout" if tag in cur else "reference" for tag in tags if (tag in ref) != (tag in cur)}
+        only = {tag: "reference" for tag in tags if tag not in cur}
         found.append("logged scalars: " + ", ".join(tag + (f" (only in the {only[tag]})" if tag in only else "")
                                                     for tag in tags))
     ref, cur = reference["counters"], current["counters"]

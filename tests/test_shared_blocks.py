@@ -15,14 +15,16 @@ ALL = STATE + ("scaleac_pixel.py",)
 SHARED = {
     # the algorithm part: networks, replay, the dormant metric, evaluation
     **{name: STATE for name in ["init_layer_", "EnsembleLinear", "EnsembleCritic", "Actor", "ReplayBuffer",
-                                "evaluate", "dormant_scores", "is_dmc"]},
-    **{name: ALL for name in ["uniform_indices", "dormant_ratios", "zero_optimizer_state_", "training_device"]},
+                                "evaluate", "dormant_scores", "is_dmc",
+                                "EnsembleLayerNorm"]},
+    **{name: ALL for name in ["uniform_indices", "dormant_ratios", "zero_optimizer_state_", "training_device",
+                              "feature_ranks", "parameter_measures"]},
     # the appendix
     **{name: STATE for name in ["DMCEnv", "configure_rendering", "make_env", "dmc_task", "check_env_id", "Run",
                                 "keep_freed_cpu_memory", "CudaGraphed", "make_update_step", "write_model_file",
                                 "EvaluateArgs", "evaluate_saved"]},
     **{name: ALL for name in ["new_run_dir", "check_run_dir", "seed_everything", "CheckpointError", "NonFiniteError",
-                              "save_checkpoint", "load_checkpoint", "check_resume_flags", "with_run_optimizer_flags",
+                              "save_checkpoint", "load_checkpoint", "check_resume_flags", "old_settings", "with_run_optimizer_flags",
                               "non_finite", "parse_args", "check_flag_rules", "FlagError", "require", "write_config",
                               "machine", "git_commit", "write_video", "method_defaults", "read_flags",
                               "field_docs", "checkpoint_flags"]},

@@ -934,3 +934,19 @@ def test_appendix_f_variants_are_told_apart_by_wandb_tags_and_the_shared_run_sta
         fig2 = next(p for p in sweep.expand_grid(json.load(f)) if p.name == "scaleac__Hopper-v5__rr64__s1")
     assert fig2.wandb_tags == ["T_R2000", "alpha0.8", "z0.8-1.2"]
     assert "wandb_tags" not in sweep.configuration(fig2)
+
+
+def test_a_resumed_sweep_run_is_still_its_grid_points_run(tmp_path, monkeypatch):
+    """A sweep resumes a run with --resume alone; its config.json then records the flags as given (a None left
+    None where it resolves as the run resolved it), so the next sweep call finds no mismatch with its point."""
+    point, = sweep.expand_grid({"methods": ["scaleac"], "env_ids": ["Hopper-v5"], "replay_ratios": [2], "seeds": [1],
+                                "flags": "--total-timesteps 120 --learning-starts 100 --batch-size 16 --hidden-dim 16 "
+                                         "--num-critics 2 --eval-interval 0 --dormant-interval 0 --max-episode-steps 30"})
+    module = sweep.load_script(point.script)
+    monkeypatch.chdir(tmp_path)
+    assert module.train(module.parse_args(point.argv(1))) == 0
+    run_dir = str(tmp_path / "runs" / point.name)
+    assert sweep.recorded_mismatch(run_dir, point) is None
+    assert module.train(module.parse_args(["--resume", run_dir, "--no-progress-bar", "--num-threads", "1"])) == 0
+    assert json.load(open(os.path.join(run_dir, "config.json")))["resumes"]  # it did resume
+    assert sweep.recorded_mismatch(run_dir, point) is None

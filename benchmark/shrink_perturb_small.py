@@ -20,6 +20,8 @@ For each seed:
      on the 256-sample batch), srank_delta of Kumar et al. (2021) with delta = 0.01: the fewest
      singular values that hold 99% of their sum, the mean over the critics.
 
+`--critic-norm layer` runs the same with RLPD's LayerNorm critics (docs/plasticity.md).
+
 What it does not show: one small task, a frozen replay (no new data after the event, so no learning
 curve), 2 critics of ScaleAC's 10, and nothing about returns.
 """
@@ -93,6 +95,7 @@ def one_seed(job: dict) -> dict:
     seed, opts = job["seed"], job["opts"]
     run = sa.Args(env_id="InvertedPendulum-v5", total_timesteps=opts["steps"], learning_starts=1000,
                   replay_ratio=opts["replay_ratio"], num_critics=NUM_CRITICS, shrink_perturb=False,
+                  critic_norm=opts["critic_norm"],
                   eval_interval=0, dormant_interval=500, progress_bar=False, checkpoint_interval=0, seed=seed)
     with tempfile.TemporaryDirectory() as work, contextlib.redirect_stdout(io.StringIO()):
         out = trained(run, os.path.join(work, "run"))
@@ -140,6 +143,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=4000, help="env steps of phase 1 (1000 of them random)")
     parser.add_argument("--replay-ratio", type=int, default=32)
+    parser.add_argument("--critic-norm", choices=["none", "layer"], default="none",
+                        help="the critics' hidden layers (scaleac_state.py --critic-norm; layer: RLPD's LayerNorm)")
     parser.add_argument("--alphas", type=float, nargs="+", default=[0.8, 0.5, 0.0, 1.0], help="1 is no event")
     parser.add_argument("--after-updates", type=int, default=1600, help="updates after the event")
     parser.add_argument("--every", type=int, default=800, help="updates between two measurements after the event")
@@ -147,16 +152,17 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=1, help="seeds run at once, one torch thread each")
     parser.add_argument("--out", help="figure path without extension (.png)")
     args = parser.parse_args()
-    opts = {"steps": args.steps, "replay_ratio": args.replay_ratio, "alphas": args.alphas,
-            "after_updates": args.after_updates, "every": args.every}
+    opts = {"steps": args.steps, "replay_ratio": args.replay_ratio, "critic_norm": args.critic_norm,
+            "alphas": args.alphas, "after_updates": args.after_updates, "every": args.every}
     jobs = [{"seed": seed, "opts": opts} for seed in args.seeds]
     if args.workers > 1:
         with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
             results = pool.map(one_seed, jobs)
     else:
         results = [one_seed(job) for job in jobs]
+    norm = "" if args.critic_norm == "none" else f", --critic-norm {args.critic_norm}"
     print(json.dumps({"phase 1": f"{args.steps} env steps at replay ratio {args.replay_ratio}, no S&P, "
-                                 f"{NUM_CRITICS} critics", "seeds": args.seeds}))
+                                 f"{NUM_CRITICS} critics{norm}", "seeds": args.seeds}))
     for r in results:
         print(json.dumps({"seed": r["seed"], "dormant/critic logged every 500 steps": r["dormant/critic logged"]}))
         for alpha, readings in r["alphas"].items():

@@ -404,6 +404,11 @@ def test_the_mechanism_demo_measures_what_it_says_and_learn_md_quotes_its_output
                              "--alphas", "0.5", "1"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "largest |ratio - alpha| over seeds and alphas" in result.stdout
+    layer = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "shrink_perturb_small.py"), "--steps",
+                            "1030", "--replay-ratio", "1", "--after-updates", "2", "--every", "2", "--seeds", "1",
+                            "--alphas", "0.8", "--critic-norm", "layer"], capture_output=True, text=True, timeout=600,
+                           cwd=tmp_path)
+    assert layer.returncode == 0 and "--critic-norm layer" in layer.stdout, layer.stderr[-2000:]
     with open(os.path.join(ROOT, "benchmark", "results", "shrink_perturb_small.txt")) as f:
         rows = [line for line in f.read().splitlines() if line.startswith(("| alpha 0", "| alpha 1", "| no event"))]
     with open(os.path.join(ROOT, "docs", "learn.md")) as f:

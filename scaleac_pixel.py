@@ -1552,7 +1552,7 @@ def git_commit() -> Optional[str]:
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "wandb_tags",
                    "num_threads", "checkpoint_interval", "resume", "save_model", "drop_final_replay", "capture_video",
-                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
+                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; no other
 RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 

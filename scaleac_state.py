@@ -1344,7 +1344,7 @@ def git_commit() -> Optional[str]:
 # -- Checkpoints (written atomically, read without running code) and the non-finite guard ------
 RESUMABLE_FLAGS = {"total_timesteps", "progress_bar", "track", "wandb_project_name", "wandb_entity", "wandb_tags",
                    "num_threads", "checkpoint_interval", "resume", "save_model", "drop_final_replay", "capture_video",
-                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; every other flag must match the checkpoint
+                   "cuda", "compile", "cudagraphs", "run_name", "exp_name", "tf32"}  # may change on resume; no other
 RUN_OPTIMIZER_FLAGS = ("capturable", "fused", "foreach", "differentiable")  # this run's choice, not the checkpoint's
 
 
@@ -1503,7 +1503,8 @@ def write_model_file(agent, args: Args, path: str, evaluation: Optional[dict] = 
     `evaluate` (below), a video or your own code (docs/checkpoints.md)."""
     obs_dim, act_dim = agent.actor.fc1.in_features, agent.actor.fc_mean.out_features
     save_checkpoint({"script": SCRIPT, "format": CHECKPOINT_FORMAT, "args": vars(args), "commit": git_commit(),
-                     "evaluation": evaluation, "torch": str(torch.__version__), **machine(agent.actor.fc1.weight.device), "obs_dim": obs_dim,
+                     "evaluation": evaluation, "torch": str(torch.__version__),
+                     **machine(agent.actor.fc1.weight.device), "obs_dim": obs_dim,
                      "act_dim": act_dim, "hidden_dim": args.hidden_dim, "num_critics": agent.qf.num_critics,
                      "env_id": args.env_id, "network_style": agent.actor.style,
                      "actor": agent.actor.state_dict(), "qf": agent.qf.state_dict()}, path)

@@ -119,9 +119,8 @@ def test_a_tracked_run_runs_with_the_real_wandb_offline(tmp_path, script_path):
     assert list((tmp_path / "wandb").glob(f"offline-run-*-{wandb_id}"))  # the run's own id
 
 
-def test_wandb_tags_from_the_flag_and_from_wandb_tags_join_the_runs_own(tmp_path, monkeypatch):
-    """--wandb-tags a,b and W&B's own WANDB_TAGS (which wandb.init(tags=...) would otherwise override) add to
-    the tags the run sets itself (exp_name, env id, rrK), each once, in order."""
+def stand_in_wandb(monkeypatch) -> list:
+    """A wandb module that records the kwargs of each wandb.init call (the list returned)."""
     import importlib.machinery
     import types
 
@@ -131,6 +130,13 @@ def test_wandb_tags_from_the_flag_and_from_wandb_tags_join_the_runs_own(tmp_path
     fake.init = lambda **kwargs: calls.append(kwargs)
     fake.define_metric = lambda name, step_metric: None
     monkeypatch.setitem(sys.modules, "wandb", fake)
+    return calls
+
+
+def test_wandb_tags_from_the_flag_and_from_wandb_tags_join_the_runs_own(tmp_path, monkeypatch):
+    """--wandb-tags a,b and W&B's own WANDB_TAGS (which wandb.init(tags=...) would otherwise override) add to
+    the tags the run sets itself (exp_name, env id, rrK), each once, in order."""
+    calls = stand_in_wandb(monkeypatch)
     monkeypatch.setenv("WANDB_TAGS", "sweep7, a")
     monkeypatch.chdir(tmp_path)
     trained(sac_rr, sac_args(total_timesteps=210, learning_starts=200, track=True, wandb_tags="a,b"))
@@ -330,16 +336,7 @@ def test_a_resumed_capture_video_run_still_renders(tmp_path, monkeypatch, script
 def test_a_tracked_pixel_run_has_its_own_wandb_run_grouped_by_method(tmp_path, monkeypatch, rendering):
     """The pixel script's W&B run as the state scripts' (the test above): an id of its own in config.json and
     the checkpoint, never appending to another run, grouped and tagged by method, env and replay ratio."""
-    import importlib.machinery
-    import json
-    import types
-
-    calls = []
-    fake = types.ModuleType("wandb")
-    fake.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
-    fake.init = lambda **kwargs: calls.append(kwargs)
-    fake.define_metric = lambda name, step_metric: None
-    monkeypatch.setitem(sys.modules, "wandb", fake)
+    calls = stand_in_wandb(monkeypatch)
     out = trained(px, pixel_args(track=True, exp_name="drqv2", replay_ratio=0.5))
     wandb_id = json.loads((tmp_path / out["run_dir"] / "config.json").read_text())["wandb_id"]
     assert torch.load(out["checkpoint_path"], weights_only=True)["wandb_id"] == wandb_id

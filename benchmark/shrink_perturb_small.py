@@ -47,6 +47,9 @@ import scaleac_state as sa  # noqa: E402
 
 SRANK_DELTA = 0.01  # Kumar et al. (2021)'s delta: the rank that keeps 1 - delta of the singular values' sum
 NUM_CRITICS = 2  # the demo's; ScaleAC's default is 10
+HELD_OUT_STEPS = 1000  # env steps of held-out transitions (all_measures): the critics never train on them
+HELD_OUT_SEED_OFFSET = 50_000  # the held-out episodes' env seed, away from training's and evaluation's
+TD_NOISE_SEED = 1  # the fixed noise of a~' in the TD error's target, the same at every reading
 
 
 def trained(args, run_dir: str) -> dict:
@@ -83,10 +86,52 @@ def distance_to_initial(agent: "sa.ScaleAC") -> float:
 
 
 @torch.no_grad()
-def measures(agent: "sa.ScaleAC", sample: dict, tau: float) -> dict:
+def td_error(agent: "sa.ScaleAC", data: dict) -> float:
+    """The critics' mean squared TD error on `data`: (Q_i(s, a) - y)^2 averaged over the critics and the
+    transitions, y Eq. (9)'s target with every target critic in the min (all N = M = 2 here, so this is the
+    target training regresses on) and a~' drawn with one fixed noise, so two readings differ only by the agent."""
+    noise = torch.randn(data["actions"].shape, generator=torch.Generator().manual_seed(TD_NOISE_SEED))
+    target = agent.critic_target(data, torch.arange(agent.args.num_critics), noise)
+    return (agent.qf(data["obs"], data["actions"]) - target).pow(2).mean().item()
+
+
+def held_out_transitions(agent: "sa.ScaleAC", seed: int) -> dict:
+    """HELD_OUT_STEPS transitions of the trained policy (sampled actions, as in training) on episodes of
+    their own, kept out of the replay: the TD error there is the critics' error on data they never fit."""
+    env = sa.make_env("InvertedPendulum-v5", seed + HELD_OUT_SEED_OFFSET)
+    buffer = sa.ReplayBuffer(HELD_OUT_STEPS, env.observation_space.shape[0], env.action_space.shape[0], "cpu")
+    scale, bias = agent.actor.action_scale.numpy(), agent.actor.action_bias.numpy()
+    obs, _ = env.reset(seed=seed + HELD_OUT_SEED_OFFSET)
+    for _ in range(HELD_OUT_STEPS):
+        action = agent.actor.act(obs)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        buffer.add(obs, (action - bias) / scale, reward, next_obs, terminated)
+        obs = env.reset()[0] if terminated or truncated else next_obs
+    env.close()
+    return buffer.gather(torch.arange(HELD_OUT_STEPS))
+
+
+@torch.no_grad()
+def measures(agent: "sa.ScaleAC", sample: dict, tau: float, held_out: dict = None) -> dict:
+    """The three readings; with `held_out` also every plasticity/* measure the scripts log (the critics'
+    and the actor's, on the same sample) and the TD error on the sample and on the held-out transitions."""
     penultimate = agent.qf.hidden_activations(sample["obs"], sample["actions"])[-1]  # [N, B, H]
-    return {"dormant": agent.dormant(sample, tau)["dormant/critic"], "distance": distance_to_initial(agent),
-            "srank": srank(penultimate)}
+    out = {"dormant": agent.dormant(sample, tau)["dormant/critic"], "distance": distance_to_initial(agent),
+           "srank": srank(penultimate)}
+    if held_out is not None:
+        out.update({key.split("/", 1)[1]: float(value) for key, value in agent.plasticity(sample).items()})
+        out.update(train_td_error=td_error(agent, sample), held_out_td_error=td_error(agent, held_out))
+    return out
+
+
+def copy_agent(agent: "sa.ScaleAC") -> "sa.ScaleAC":
+    """A deep copy with the last update's gradients (deepcopy leaves a Parameter's .grad behind), so the
+    gradient norms read before the event are phase 1's last; every update sets them anew."""
+    copied = copy.deepcopy(agent)
+    for network in ("qf", "actor"):
+        for mine, theirs in zip(getattr(copied, network).parameters(), getattr(agent, network).parameters()):
+            mine.grad = None if theirs.grad is None else theirs.grad.clone()
+    return copied
 
 
 def one_seed(job: dict) -> dict:
@@ -105,18 +150,22 @@ def one_seed(job: dict) -> dict:
     sample = out["buffer"].sample(run.dormant_batch_size, torch.Generator().manual_seed(0))  # one for every reading
     result = {"seed": seed, "alphas": {},
               "dormant/critic logged": {e.step: round(e.value, 4) for e in logged.Scalars("dormant/critic")}}
+    held_out = None
+    if opts.get("all_measures"):
+        held_out = held_out_transitions(out["agent"], seed)
+        result["plasticity/critic_srank logged"] = {e.step: e.value for e in logged.Scalars("plasticity/critic_srank")}
     for alpha in opts["alphas"]:
-        agent = copy.deepcopy(out["agent"])
+        agent = copy_agent(out["agent"])
         agent.args = replace(agent.args, shrink_perturb_alpha=alpha, shrink_perturb_networks="critic")
-        readings = {"before": measures(agent, sample, tau)}
+        readings = {"before": measures(agent, sample, tau, held_out)}
         if alpha < 1.0:
             agent.shrink_perturb()  # Line 19, Eq. (7)
-        readings["right after"] = measures(agent, sample, tau)
+        readings["right after"] = measures(agent, sample, tau, held_out)
         torch.manual_seed(seed)  # the same minibatches and noise after every event
         for n in range(1, opts["after_updates"] + 1):
             agent.update(out["buffer"], with_actor=n % actor_interval == 0)
             if n % opts["every"] == 0:
-                readings[n] = measures(agent, sample, tau)
+                readings[n] = measures(agent, sample, tau, held_out)
         result["alphas"][alpha] = readings
     return result
 

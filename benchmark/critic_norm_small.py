@@ -43,7 +43,11 @@ REPORTED = [("dormant", "critics' dormant ratio (tau 0.01)", 4),
             ("critic_grad_to_weight_norm", "critics' last gradient norm / weight norm", 6),
             ("critic_relative_distance_to_init", "critics' ||phi - phi_0|| / ||phi_0||", 4),
             ("train_td_error", "critics' TD error (MSE) on the measurement sample, from the replay", 4),
-            ("held_out_td_error", "critics' TD error (MSE) on held-out transitions", 4)]
+            ("held_out_td_error", "critics' TD error (MSE) on held-out transitions", 4),
+            # the actor: not touched by the event (S&P on the critics only), trained on against the critics after it
+            ("actor_srank", "actor's srank (delta 0.01)", 1),
+            ("actor_grad_to_weight_norm", "actor's last gradient norm / weight norm", 6),
+            ("actor_relative_distance_to_init", "actor's ||theta - theta_0|| / ||theta_0||", 4)]
 FIGURE = ["dormant", "critic_srank", "critic_feature_norm", "held_out_td_error"]
 
 
@@ -83,15 +87,17 @@ def report(results: list, ratios: list, out: str = None) -> None:
     points = list(results[0]["alphas"][next(iter(results[0]["alphas"]))])
     print(json.dumps({"jobs": len(results), "seeds": seeds, "replay ratios": ratios,
                       "phase 1": f"{results[0]['steps']} env steps, no S&P, {demo.NUM_CRITICS} critics"}))
-    print("\nphase 1, the critics' dormant ratio logged by the run every 500 env steps: mean over seeds [min, max]")
-    steps = list(results[0]["dormant/critic logged"])
-    print("| replay ratio | critics | " + " | ".join(steps) + " |\n|" + "---|" * (len(steps) + 2))
-    for ratio in ratios:
-        for norm in ("none", "layer"):
-            runs = [r for r in results if r["replay_ratio"] == ratio and r["critic_norm"] == norm]
-            if runs:
-                cells = [cell_text([r["dormant/critic logged"][s] for r in runs], 4) for s in steps]
-                print(f"| {ratio} | {LABELS[norm]} | " + " | ".join(cells) + f" |  (seeds: {len(runs)})")
+    for logged, name, digits in [("dormant/critic logged", "the critics' dormant ratio", 4),
+                                 ("plasticity/critic_srank logged", "the critics' srank", 1)]:
+        print(f"\nphase 1, {name} logged by the run every 500 env steps: mean over seeds [min, max]")
+        steps = list(results[0][logged])
+        print("| replay ratio | critics | " + " | ".join(steps) + " |\n|" + "---|" * (len(steps) + 2))
+        for ratio in ratios:
+            for norm in ("none", "layer"):
+                runs = [r for r in results if r["replay_ratio"] == ratio and r["critic_norm"] == norm]
+                if runs:
+                    cells = [cell_text([r[logged][step] for r in runs], digits) for step in steps]
+                    print(f"| {ratio} | {LABELS[norm]} | " + " | ".join(cells) + " |")
     for key, name, digits in REPORTED:
         print(f"\n{name}: mean over seeds [min, max]; columns: before the event, right after, updates after")
         print("| replay ratio | critics | event | " + " | ".join(str(p) for p in points) + " |")

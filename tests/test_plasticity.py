@@ -197,3 +197,81 @@ def test_the_pixel_agent_measures_its_networks_and_sp_scales_their_distance(rend
     for name in ("encoder", "critic", "actor"):
         assert float(after[f"plasticity/{name}_distance_to_init"]) == pytest.approx(
             0.8 * float(before[f"plasticity/{name}_distance_to_init"]), rel=1e-6), name
+
+
+# -- the small study (benchmark/critic_norm_small.py, on the frozen-buffer demo) ---------------------
+def demo_modules():
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmark"))
+    import critic_norm_small
+    import shrink_perturb_small
+
+    return shrink_perturb_small, critic_norm_small
+
+
+def test_the_studys_td_error_is_the_critic_loss_training_computes_on_the_same_data():
+    """demo.td_error: the critics' mean squared error against Eq. (9)'s target with all N target critics and a
+    fixed noise, which is what update_critic's losses/qf_loss reads before its step with those members and
+    that noise; and a second reading of an unchanged agent gives the same value (the noise is fixed)."""
+    demo, _ = demo_modules()
+    agent, rb = trained_agent(sa, num_critics=2, num_min_critics=2)
+    data = rb.sample(64, torch.Generator().manual_seed(3))
+    td = demo.td_error(agent, data)
+    assert td == demo.td_error(agent, data)
+    noise = torch.randn(data["actions"].shape, generator=torch.Generator().manual_seed(demo.TD_NOISE_SEED))
+    stats = agent.update_critic(data, members=torch.arange(2), noise=noise)
+    assert float(stats["losses/qf_loss"]) == pytest.approx(td, rel=1e-5)
+    assert demo.td_error(agent, data) != td  # the step moved the critics
+
+
+def test_held_out_transitions_come_from_episodes_the_replay_never_holds(tmp_path):
+    demo, _ = demo_modules()
+    env = sa.make_env("InvertedPendulum-v5", 0)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    args = sa.resolve(sa.Args(env_id="InvertedPendulum-v5", hidden_dim=16, num_critics=2), act_dim)
+    agent = sa.ScaleAC(obs_dim, act_dim, env.action_space.low, env.action_space.high, args, torch.device("cpu"))
+    torch.manual_seed(5)  # the actions are sampled from the policy with torch's generator, as in training
+    held_out = demo.held_out_transitions(agent, seed=1)
+    assert held_out["obs"].shape == (demo.HELD_OUT_STEPS, obs_dim) and held_out["actions"].abs().max() <= 1
+    torch.manual_seed(5)
+    again = demo.held_out_transitions(agent, seed=1)  # its own env seed: a seeded run draws the same ones
+    torch.testing.assert_close(held_out["next_obs"], again["next_obs"])
+    going_on = held_out["terminations"][:-1] == 0  # within an episode s_{t+1} is the last step's s'
+    torch.testing.assert_close(held_out["obs"][1:][going_on], held_out["next_obs"][:-1][going_on], rtol=0, atol=0)
+    assert held_out["terminations"].sum() > 0  # an untrained policy drops the pole: several episodes
+
+
+def test_the_small_study_runs_every_cell_resumes_and_reports_each_measure(tmp_path):
+    """A tiny run of the whole study: one JSON line per (replay ratio, critic norm, seed), a second command
+    skips them, the tables hold each cell of the 2 x 2 at each ratio, and Eq. (7) shows in the results: right
+    after the event the critics' distance to phi_0 is alpha times the one before, and without it unchanged."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    _, study = demo_modules()
+    results = tmp_path / "study.jsonl"
+    command = [sys.executable, os.path.join(os.path.dirname(study.__file__), "critic_norm_small.py"), "--steps", "1020",
+               "--replay-ratios", "2", "1", "--after-updates", "2", "--every", "2", "--seeds", "1",
+               "--workers", "2", "--results", str(results)]
+    first = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert first.returncode == 0, first.stderr[-2000:]
+    lines = [json.loads(line) for line in results.read_text().splitlines()]
+    assert sorted(r["key"] for r in lines) == sorted(f"steps1020-rr{rr}-{norm}-seed1" for rr in (2, 1)
+                                                     for norm in ("none", "layer"))
+    second = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert second.returncode == 0 and len(results.read_text().splitlines()) == 4 and "done" not in second.stderr
+    assert second.stdout == first.stdout
+    for key, name, _ in study.REPORTED:
+        table = first.stdout.split(name + ":", 1)[1].split("\n\n", 1)[0]
+        assert all(f"| {rr} | {label} | {event} |" in table for rr in (2, 1) for label in ("plain", "LayerNorm")
+                   for event in ("S&P", "no event")), key
+    for r in lines:
+        sp, none = r["alphas"][str(study.SHRINK_PERTURB_ALPHA)], r["alphas"]["1.0"]
+        assert sp["right after"]["critic_distance_to_init"] == pytest.approx(
+            study.SHRINK_PERTURB_ALPHA * sp["before"]["critic_distance_to_init"], rel=1e-6)
+        assert none["right after"] == none["before"]
+        assert {"held_out_td_error", "train_td_error", "critic_grad_to_weight_norm", "actor_srank"} <= set(sp["2"])

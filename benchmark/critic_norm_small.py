@@ -48,6 +48,8 @@ REPORTED = [("dormant", "critics' dormant ratio (tau 0.01)", 4),
             ("actor_srank", "actor's srank (delta 0.01)", 1),
             ("actor_grad_to_weight_norm", "actor's last gradient norm / weight norm", 6),
             ("actor_relative_distance_to_init", "actor's ||theta - theta_0|| / ||theta_0||", 4)]
+SUMMARY = [("dormant", 4), ("critic_srank", 1), ("critic_relative_distance_to_init", 2), ("train_td_error", 2),
+           ("held_out_td_error", 2)]  # the last reading, S&P against no event
 FIGURE = ["dormant", "critic_srank", "critic_feature_norm", "held_out_td_error"]
 
 
@@ -98,6 +100,18 @@ def report(results: list, ratios: list, out: str = None) -> None:
                 if runs:
                     cells = [cell_text([r[logged][step] for r in runs], digits) for step in steps]
                     print(f"| {ratio} | {LABELS[norm]} | " + " | ".join(cells) + " |")
+    last = points[-1]
+    print(f"\n{last} updates after the event: S&P / no event, means over seeds (seeds where S&P is lower)")
+    print("| replay ratio | critics | " + " | ".join(key for key, _ in SUMMARY) + " |\n|" + "---|" * (len(SUMMARY) + 2))
+    for ratio in ratios:
+        for norm in ("none", "layer"):
+            sp, none = (readings(results, ratio, norm, cell_event) for cell_event in ("S&P", "no event"))
+            if sp and none:
+                cells = [f"{statistics.mean(a[last][key] for a in sp):.{digits}f} / "
+                         f"{statistics.mean(b[last][key] for b in none):.{digits}f} "
+                         f"({sum(a[last][key] < b[last][key] for a, b in zip(sp, none))} of {len(sp)})"
+                         for key, digits in SUMMARY]
+                print(f"| {ratio} | {LABELS[norm]} | " + " | ".join(cells) + " |")
     for key, name, digits in REPORTED:
         print(f"\n{name}: mean over seeds [min, max]; columns: before the event, right after, updates after")
         print("| replay ratio | critics | event | " + " | ".join(str(p) for p in points) + " |")

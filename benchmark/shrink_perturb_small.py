@@ -1,6 +1,8 @@
-"""The mechanism of Shrink & Perturb, shown small and over seeds: critics driven dormant by a high
-replay ratio on a small task, then one S&P event at several alphas, and three measures before, right
-after, and while training goes on (docs/learn.md quotes the output).
+"""The mechanism of Shrink & Perturb, shown small and over seeds: critics trained at a high replay
+ratio on a small task until part of them is dormant, then one S&P event at several alphas, and three
+measures before, right after, and while training goes on (docs/learn.md quotes the output). Its
+low-ratio control (benchmark/critic_norm_small.py, docs/plasticity.md) finds these critics as
+dormant at replay ratio 2: on this task the dormancy comes with the first updates, not the ratio.
 
     python benchmark/shrink_perturb_small.py --workers 2 --out docs/figures/shrink_perturb_small \\
         > benchmark/results/shrink_perturb_small.txt

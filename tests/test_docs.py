@@ -486,3 +486,91 @@ def test_learn_mds_worked_numbers_of_the_sp_section_are_the_demos_output():
         learn = " ".join(f.read().split())
     for sentence in expected:
         assert sentence in learn, sentence
+
+
+# -- docs/plasticity.md: the small study's numbers, from its committed results ---------------------
+def test_plasticity_mds_small_study_is_the_committed_results_output():
+    """benchmark/results/critic_norm_small.txt is what critic_norm_small.py --report-only prints from the
+    committed .jsonl (so the text was not edited apart from its data), the page's two tables are its rows,
+    and each number of the page's prose is recomputed here from the .jsonl."""
+    import statistics
+    import subprocess
+
+    study = os.path.join(ROOT, "benchmark", "critic_norm_small.py")
+    results = os.path.join(ROOT, "benchmark", "results", "critic_norm_small.jsonl")
+    report = subprocess.run([sys.executable, study, "--results", results, "--report-only"], capture_output=True,
+                            text=True, timeout=600, cwd=ROOT)
+    assert report.returncode == 0, report.stderr[-2000:]
+    with open(os.path.join(ROOT, "benchmark", "results", "critic_norm_small.txt")) as f:
+        committed = f.read()
+    assert committed.rsplit("\nwrote ", 1)[0].rstrip("\n") == report.stdout.rstrip("\n")
+    with open(os.path.join(ROOT, "docs", "plasticity.md")) as f:
+        page = f.read()
+    blocks = committed.split("\n\n")
+    table_rows = [row for block in blocks if block.startswith(("phase 1, the critics' dormant", "1600 updates after"))
+                  for row in block.splitlines()[3:]]
+    assert len(table_rows) == 8 and all(row in page for row in table_rows)
+    with open(results) as f:
+        runs = [json.loads(line) for line in f]
+
+    def values(ratio, norm, pick):  # by seed
+        return [pick(r) for r in sorted(runs, key=lambda r: r["seed"])
+                if r["replay_ratio"] == ratio and r["critic_norm"] == norm]
+
+    def phase1(ratio, norm, step):
+        return values(ratio, norm, lambda r: r["dormant/critic logged"][step])
+
+    def reading(ratio, norm, alpha, point, key):
+        return statistics.mean(values(ratio, norm, lambda r: r["alphas"][alpha][point][key]))
+
+    def logged_srank(norm, step):
+        return statistics.mean(values(32, norm, lambda r: r["plasticity/critic_srank logged"][step]))
+
+    def fewer_dormant_units(ratio, norm):  # S&P against no event at the end, in units of the 1,024
+        return statistics.mean(values(ratio, norm, lambda r: (r["alphas"]["1.0"]["1600"]["dormant"] -
+                                                             r["alphas"]["0.8"]["1600"]["dormant"]) * 1024))
+
+    def srank_gap(norm, point):
+        return reading(32, norm, "0.8", point, "critic_srank") - reading(32, norm, "1.0", point, "critic_srank")
+
+    held_out = {(ratio, norm, alpha, point): reading(ratio, norm, alpha, point, "held_out_td_error")
+                for ratio in (32, 2) for norm in ("none", "layer") for alpha in ("0.8", "1.0")
+                for point in ("before", "right after", "1600")}
+    distance = {(key, norm): reading(32, norm, "0.8", "before", f"critic_{key}distance_to_init")
+                for key in ("", "relative_") for norm in ("none", "layer")}
+    dormant = {(ratio, alpha): reading(ratio, "none", alpha, "1600", "dormant") for ratio in (32, 2)
+               for alpha in ("0.8", "1.0")}
+    text = " ".join(page.split())
+    expected = [
+        f"{statistics.mean(phase1(32, 'layer', '2000')):.4f} of their units dormant at replay ratio 32 "
+        f"({statistics.mean(phase1(2, 'layer', '2000')):.4f} at ratio 2), against "
+        f"{statistics.mean(phase1(32, 'none', '2000')):.4f} ({statistics.mean(phase1(2, 'none', '2000')):.4f})",
+        f"LayerNorm: {held_out[(32, 'layer', '0.8', '1600')]:.2f} against {held_out[(32, 'layer', '1.0', '1600')]:.2f}; "
+        f"plain: {held_out[(32, 'none', '0.8', '1600')]:.2f} against {held_out[(32, 'none', '1.0', '1600')]:.2f}",
+        f"they went from {statistics.mean(phase1(32, 'none', '1000')):.4f} (untrained, at 1,000 env steps) to "
+        f"{statistics.mean(phase1(32, 'none', '1500')):.4f} (ratio 32) and {statistics.mean(phase1(2, 'none', '1500')):.4f}",
+        f"largest dormant ratio at 2,000 env steps, {max(phase1(32, 'layer', '2000') + phase1(2, 'layer', '2000')):.4f}, "
+        f"is below the plain critics' smallest, {min(phase1(32, 'none', '2000') + phase1(2, 'none', '2000')):.4f}",
+        f"({logged_srank('layer', '2000'):.1f} against {logged_srank('none', '2000'):.1f} at ratio 32, from "
+        f"{logged_srank('layer', '1000'):.1f} and {logged_srank('none', '1000'):.1f} at 1,000 env steps)",
+        f"(relative distance {distance[('relative_', 'layer')]:.2f} against {distance[('relative_', 'none')]:.2f} "
+        f"before the event; in absolute terms {distance[('', 'layer')]:.1f} against {distance[('', 'none')]:.1f}",
+        f"(held-out: {held_out[(32, 'layer', '0.8', 'before')]:.2f} to {held_out[(32, 'layer', '0.8', 'right after')]:.2f} "
+        f"at ratio 32), more than the plain critics' ({held_out[(32, 'none', '0.8', 'before')]:.2f} to "
+        f"{held_out[(32, 'none', '0.8', 'right after')]:.2f})",
+        f"moved by {fewer_dormant_units(2, 'layer'):.1f} units of the 1,024 or less on average "
+        f"({fewer_dormant_units(32, 'layer'):.1f} at ratio 32)",
+        f"({dormant[(32, '0.8')]:.4f} against {dormant[(32, '1.0')]:.4f} at ratio 32, "
+        f"{fewer_dormant_units(32, 'none'):.1f} units of 1,024 on average, 5 of 5 seeds; "
+        f"{fewer_dormant_units(2, 'none'):.1f} units at ratio 2)",
+        f"(held-out at ratio 32: {held_out[(32, 'none', '0.8', '1600')]:.2f} against {held_out[(32, 'none', '1.0', '1600')]:.2f})",
+        f"(LayerNorm at ratio 32: {srank_gap('layer', 'right after'):.1f} right after, {srank_gap('layer', '1600'):.1f} at "
+        f"the end; plain: {srank_gap('none', 'right after'):.1f}, {srank_gap('none', '1600'):.1f})",
+        f"(plain without the event: {held_out[(2, 'none', '1.0', 'before')]:.2f} to {held_out[(2, 'none', '1.0', '1600')]:.2f})"]
+    assert fewer_dormant_units(2, "layer") >= abs(fewer_dormant_units(32, "layer"))  # "or less"
+    assert all(held_out[(2, norm, alpha, "1600")] > held_out[(2, norm, alpha, "before")]
+               for norm in ("none", "layer") for alpha in ("0.8", "1.0"))  # "rose ... in every cell"
+    for sentence in expected:
+        assert sentence in text, sentence
+    assert phase1(2, "none", "1000") == phase1(32, "none", "1000")  # "both ratios read the same untrained critics"
+    assert sorted({r["seed"] for r in runs}) == [1, 2, 3, 4, 5] and len(runs) == 20  # the seeds the page names

@@ -76,8 +76,8 @@ def event(alpha) -> str:
 
 def readings(results: list, replay_ratio: int, norm: str, cell_event: str) -> list:
     """Each seed's readings of one cell: {point: {measure: value}}, points "before", "right after", n."""
-    return [readings for r in results if r["replay_ratio"] == replay_ratio and r["critic_norm"] == norm
-            for alpha, readings in r["alphas"].items() if event(alpha) == cell_event]
+    return [by_point for r in results if r["replay_ratio"] == replay_ratio and r["critic_norm"] == norm
+            for alpha, by_point in r["alphas"].items() if event(alpha) == cell_event]
 
 
 def cell_text(values: list, digits: int) -> str:
@@ -161,7 +161,8 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=400, help="updates between two measurements after the event")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     parser.add_argument("--workers", type=int, default=1, help="jobs run at once, one torch thread each")
-    parser.add_argument("--results", required=True, help="JSON lines: finished jobs are appended, and skipped on a rerun")
+    parser.add_argument("--results", required=True, help="JSON lines: finished jobs are appended, and skipped on a rerun (a job is its --steps, ratio, "
+                             "critic norm and seed: other --after-updates or --every need a file of their own)")
     parser.add_argument("--report-only", action="store_true", help="tables and figure from --results, no runs")
     parser.add_argument("--out", help="figure path without extension (.png)")
     args = parser.parse_args()

@@ -574,3 +574,67 @@ def test_plasticity_mds_small_study_is_the_committed_results_output():
         assert sentence in text, sentence
     assert phase1(2, "none", "1000") == phase1(32, "none", "1000")  # "both ratios read the same untrained critics"
     assert sorted({r["seed"] for r in runs}) == [1, 2, 3, 4, 5] and len(runs) == 20  # the seeds the page names
+
+
+def test_plasticity_mds_hopper_curves_are_the_committed_runs(tmp_path):
+    """docs/plasticity.md's Hopper-v5 section: its tables are what plot.py prints from the committed runs of
+    benchmark/sweeps/hopper_critic_norm_cpu.json, and each claim of its prose holds in their scalars."""
+    import subprocess
+
+    folder = "hopper_critic_norm_cpu"
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "benchmark", "plot.py"), os.path.join(RESULTS, folder),
+                             "--grid", os.path.join(ROOT, "benchmark", "sweeps", f"{folder}.json"), "--band", "range",
+                             "--out", str(tmp_path / "figure"), "--table-steps", "3000", "5000", "7000", "9000"],
+                            capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    with open(os.path.join(ROOT, "docs", "plasticity.md")) as f:
+        page = f.read()
+    rows = [line for line in result.stdout.splitlines() if line.startswith("| Hopper-v5 |")]
+    assert len(rows) == 16 and all(row in page for row in rows)
+    runs = {}
+    for info, scalars in runs_of(folder):
+        runs.setdefault(info["variant"] or info["default_variant"], {})[info["seed"]] = scalars
+    assert {variant: sorted(seeds) for variant, seeds in runs.items()} == {
+        v: [1, 2, 3] for v in ("plain_sp", "plain_no_sp", "layer_sp", "layer_no_sp")}
+
+    def at(variant, tag, step):
+        return [runs[variant][seed][tag][step] for seed in (1, 2, 3)]
+
+    def mean_at(variant, tag, step):
+        return mean(at(variant, tag, step))
+
+    dormant = "dormant/critic"
+    steps = sorted(runs["plain_sp"][1][dormant])
+    layer, plain = ("layer_sp", "layer_no_sp"), ("plain_sp", "plain_no_sp")
+    assert all(max(v for x in layer for v in at(x, dormant, s)) < min(v for x in plain for v in at(x, dormant, s))
+               for s in steps if s >= 1500)
+    events = {variant: [(runs[variant][seed][f"{dormant}_before_shrink_perturb"][s],
+                         runs[variant][seed][f"{dormant}_after_shrink_perturb"][s])
+                        for seed in (1, 2, 3) for s in (2000, 4000, 6000, 8000)] for variant in ("plain_sp", "layer_sp")}
+    assert sum(after < before for before, after in events["plain_sp"]) == 12
+    assert sum(after > before for before, after in events["layer_sp"]) == 10
+    assert [mean_at("layer_sp", dormant, s) > mean_at("layer_no_sp", dormant, s) for s in (3000, 5000, 9000)] == [True] * 3
+    assert mean_at("layer_sp", dormant, 7000) == pytest.approx(mean_at("layer_no_sp", dormant, 7000), abs=1e-9)
+    assert [mean_at("plain_sp", dormant, s) < mean_at("plain_no_sp", dormant, s) for s in (3000, 5000, 7000, 9000)] == [
+        False, True, False, True]
+    ret = "eval/episodic_return"
+    assert max(at("plain_sp", ret, 9000)) < min(at("plain_no_sp", ret, 9000))
+    assert max(at("plain_sp", ret, 7000)) > min(at("plain_no_sp", ret, 7000))  # overlapping at 7,000
+    minutes = sorted(info["wall_s"] / 60 for info, _ in runs_of(folder))
+    text = " ".join(page.split())
+    expected = [
+        f"({mean_at('plain_sp', dormant, 9000):.4f} with S&P and {mean_at('plain_no_sp', dormant, 9000):.3f} without "
+        f"at 9,000 env steps, from at most {max(v for x in layer + plain for v in at(x, dormant, 500)):.4f} at 500",
+        f"({mean_at('layer_sp', dormant, 9000):.4f} with S&P and {mean_at('layer_no_sp', dormant, 9000):.4f} without at 9,000)",
+        f"(LayerNorm {mean_at('layer_no_sp', ret, 9000):.1f}, plain {mean_at('plain_no_sp', ret, 9000):.1f}, against "
+        f"{mean_at('layer_sp', ret, 9000):.1f} and {mean_at('plain_sp', ret, 9000):.1f} with S&P)",
+        f"(with S&P at most {max(at('plain_sp', ret, 9000)):.1f}, without at least {min(at('plain_no_sp', ret, 9000)):.1f})",
+        f"{minutes[0]:.1f} to {minutes[-1]:.1f} minutes a run"]
+    for sentence in expected:
+        assert sentence in text, sentence
+    with_commits = set()
+    for run_dir in glob.glob(os.path.join(RESULTS, folder, "runs", "*")):
+        with open(os.path.join(run_dir, "config.json")) as f:
+            with_commits.add(json.load(f)["commit"])
+    assert {commit[:7] for commit in with_commits} == {"7b0b2ba", "8b45e8a"}  # the page names them
+    assert not any("+" in commit for commit in with_commits)  # the script clean at both

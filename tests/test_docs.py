@@ -613,22 +613,31 @@ def test_plasticity_mds_hopper_curves_are_the_committed_runs(tmp_path):
                         for seed in (1, 2, 3) for s in (2000, 4000, 6000, 8000)] for variant in ("plain_sp", "layer_sp")}
     assert sum(after < before for before, after in events["plain_sp"]) == 12
     assert sum(after > before for before, after in events["layer_sp"]) == 10
-    assert [mean_at("layer_sp", dormant, s) > mean_at("layer_no_sp", dormant, s) for s in (3000, 5000, 9000)] == [True] * 3
-    assert mean_at("layer_sp", dormant, 7000) == pytest.approx(mean_at("layer_no_sp", dormant, 7000), abs=1e-9)
-    assert [mean_at("plain_sp", dormant, s) < mean_at("plain_no_sp", dormant, s) for s in (3000, 5000, 7000, 9000)] == [
-        False, True, False, True]
+
+    def signs(with_sp, without):  # (higher, lower, the same) on average over the readings from 2,500 on
+        diffs = [mean_at(with_sp, dormant, s) - mean_at(without, dormant, s) for s in steps if s >= 2500]
+        return sum(d > 1e-12 for d in diffs), sum(d < -1e-12 for d in diffs), sum(abs(d) <= 1e-12 for d in diffs)
+
+    assert signs("layer_sp", "layer_no_sp") == (6, 7, 1) and signs("plain_sp", "plain_no_sp") == (7, 7, 0)
+    assert len([s for s in steps if s >= 2500]) == 14
     ret = "eval/episodic_return"
-    assert max(at("plain_sp", ret, 9000)) < min(at("plain_no_sp", ret, 9000))
-    assert max(at("plain_sp", ret, 7000)) > min(at("plain_no_sp", ret, 7000))  # overlapping at 7,000
+    assert all(min(mean_at(x, ret, s) for x in layer) > max(mean_at(x, ret, s) for x in plain) for s in (6000, 7000, 8000))
+    margin = min(v for x in layer for v in at(x, ret, 8000)) - max(v for x in plain for v in at(x, ret, 8000))
+    assert margin > 0
+    assert [mean_at(x, ret, 9000) < mean_at(y, ret, 9000) for x, y in (("layer_sp", "layer_no_sp"),
+                                                                        ("plain_sp", "plain_no_sp"))] == [True, True]
+    layer_2000 = mean(at("layer_sp", dormant, 2000) + at("layer_no_sp", dormant, 2000))
+    untrained = [v for x in layer + plain for v in at(x, dormant, 500)]
     minutes = sorted(info["wall_s"] / 60 for info, _ in runs_of(folder))
     text = " ".join(page.split())
     expected = [
-        f"({mean_at('plain_sp', dormant, 9000):.4f} with S&P and {mean_at('plain_no_sp', dormant, 9000):.3f} without "
-        f"at 9,000 env steps, from at most {max(v for x in layer + plain for v in at(x, dormant, 500)):.4f} at 500",
-        f"({mean_at('layer_sp', dormant, 9000):.4f} with S&P and {mean_at('layer_no_sp', dormant, 9000):.4f} without at 9,000)",
-        f"(LayerNorm {mean_at('layer_no_sp', ret, 9000):.1f}, plain {mean_at('plain_no_sp', ret, 9000):.1f}, against "
-        f"{mean_at('layer_sp', ret, 9000):.1f} and {mean_at('plain_sp', ret, 9000):.1f} with S&P)",
-        f"(with S&P at most {max(at('plain_sp', ret, 9000)):.1f}, without at least {min(at('plain_no_sp', ret, 9000)):.1f})",
+        f"to {mean_at('plain_sp', dormant, 9000):.4f} with S&P and {mean_at('plain_no_sp', dormant, 9000):.3f} without "
+        f"at 9,000 env steps, from at most {max(untrained):.4f} at 500",
+        f"from {layer_2000:.4f} at 2,000 to {mean_at('layer_sp', dormant, 9000):.4f} with S&P and "
+        f"{mean_at('layer_no_sp', dormant, 9000):.4f} without at 9,000, above the untrained critics' "
+        f"{min(untrained):.4f} to {max(untrained):.4f}",
+        f"(by {margin:.3f} at the closest pair)",
+        f"({max(at('layer_no_sp', ret, 9000)):.1f} without S&P, {min(at('layer_sp', ret, 9000)):.1f} with)",
         f"{minutes[0]:.1f} to {minutes[-1]:.1f} minutes a run"]
     for sentence in expected:
         assert sentence in text, sentence

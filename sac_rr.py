@@ -621,6 +621,10 @@ class SAC:
             out.update({f"plasticity/{name}_{key}": value for key, value in measures.items()})
         return out
 
+    def measures(self, data: dict, tau: float) -> dict:
+        """Every measurement logged at --dormant-interval and around an event: dormant/* and plasticity/*."""
+        return {**self.dormant(data, tau), **self.plasticity(data)}
+
     def state_dict(self) -> dict:
         """All a resume needs of the agent: networks, optimizers, the temperature and the initial parameters."""
         return {**{name: getattr(self, name).state_dict() for name in self.STATEFUL},
@@ -716,7 +720,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
             # the measurements see the agent as trained up to step t, before a reset that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0:
                 data = rb.sample(args.dormant_batch_size, measure_rng)
-                run.log({**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)}, global_step)
+                run.log(agent.measures(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode's, for --capture-video
                 seed = args.seed + EVAL_SEED_OFFSET + global_step  # each evaluation's own episodes
@@ -729,9 +733,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
             if reset_is_due(args, progress.updates_since_reset, global_step, first=not progress.reset_steps):
                 # the dormant ratio just before and after, on the same samples: the drop the reset causes
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval else None
-                before = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
+                before = agent.measures(data, args.dormant_tau) if data else {}
                 agent.reset()
-                after = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
+                after = agent.measures(data, args.dormant_tau) if data else {}
                 # the official count restarts at 0; the exact schedule keeps the updates past the multiple
                 progress.updates_since_reset = progress.updates_since_reset % args.reset_interval \
                     if not args.reset_check_interval else 0

@@ -769,6 +769,10 @@ class VisualScaleAC:
             out.update({f"plasticity/{name}_{key}": value for key, value in measures.items()})
         return out
 
+    def measures(self, data: dict, tau: float) -> dict:
+        """Every measurement logged at --dormant-interval and around an event: dormant/* and plasticity/*."""
+        return {**self.dormant(data, tau), **self.plasticity(data)}
+
     def state_dict(self) -> dict:
         """All a resume needs of the agent: networks, optimizers, theta_0 and Adaptive RR's FAU sums."""
         return {**{name: m.state_dict() for name, m in self.networks().items()},
@@ -930,7 +934,7 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
             # the measurements see the agent as trained up to step t, before an S&P that falls on it
             if args.dormant_interval and global_step % args.dormant_interval == 0 and rb.has_samples():
                 data = rb.sample(args.dormant_batch_size, measure_rng)
-                run.log({**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)}, global_step)
+                run.log(agent.measures(data, args.dormant_tau), global_step)
             if args.eval_interval and global_step % args.eval_interval == 0:
                 frames = [] if args.capture_video else None  # the first episode's, for --capture-video
                 returns = evaluate(agent, eval_env, args, args.seed + EVAL_SEED_OFFSET + global_step, frames)
@@ -943,9 +947,9 @@ def train(args: Args, run_dir: Optional[str] = None) -> int:
                 # the dormant ratio just before and after, on the same samples: the drop S&P causes
                 data = rb.sample(args.dormant_batch_size, measure_rng) if args.dormant_interval and rb.has_samples() \
                     else None
-                before = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
+                before = agent.measures(data, args.dormant_tau) if data else {}
                 agent.shrink_perturb()  # Line 19: Eq. (6)-(7)
-                after = {**agent.dormant(data, args.dormant_tau), **agent.plasticity(data)} if data else {}
+                after = agent.measures(data, args.dormant_tau) if data else {}
                 progress.shrink_perturb_steps.append(global_step)
                 run.log({**{f"{k}_before_shrink_perturb": v for k, v in before.items()},
                          **{f"{k}_after_shrink_perturb": v for k, v in after.items()},

@@ -47,7 +47,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 import scaleac_state as sa  # noqa: E402
 
-SRANK_DELTA = 0.01  # Kumar et al. (2021)'s delta: the rank that keeps 1 - delta of the singular values' sum
+SRANK_DELTA = sa.SRANK_DELTA  # Kumar et al. (2021)'s 0.01: the rank keeps 1 - delta of the singular values' sum
 NUM_CRITICS = 2  # the demo's; ScaleAC's default is 10
 HELD_OUT_STEPS = 1000  # env steps of held-out transitions (all_measures): the critics never train on them
 HELD_OUT_SEED_OFFSET = 50_000  # the held-out episodes' env seed, away from training's and evaluation's
@@ -72,13 +72,10 @@ def trained(args, run_dir: str) -> dict:
     return {**runs[-1].state, "args": runs[-1].args}
 
 
-def srank(features: torch.Tensor, delta: float = SRANK_DELTA) -> float:
-    """Effective rank of features [..., B, H]: min k with sum_{i<=k} sigma_i >= (1 - delta) sum_i sigma_i,
-    per leading index (one per critic), averaged."""
-    sigma = torch.linalg.svdvals(features.double())  # descending
-    share = sigma.cumsum(-1) / sigma.sum(-1, keepdim=True)
-    ranks = (share < 1.0 - delta).sum(-1) + 1  # the first k whose share reaches 1 - delta
-    return ranks.double().mean().item()
+def srank(features: torch.Tensor) -> float:
+    """srank_delta of features [..., B, H] (Kumar et al. 2021; the script's `feature_ranks`, the tag
+    plasticity/critic_srank): per leading index (one per critic), averaged."""
+    return sa.feature_ranks(features)[0].mean().item()
 
 
 def distance_to_initial(agent: "sa.ScaleAC") -> float:
